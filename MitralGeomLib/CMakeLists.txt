@@ -1,0 +1,30 @@
+#-----------------------------------------------------------------------------
+# Library-only scripted "module": the MitralGeomLib Python package, installed into Slicer's
+# scripted-modules folder as a package (MitralGeomLib/...), with no module class of its own.
+# Every .py file of the package must be listed here, or the Extensions Manager package
+# lacks it (a test in Testing/ checks this).
+set(MODULE_NAME MitralGeomLib)
+
+set(MODULE_PYTHON_SCRIPTS
+  __init__.py
+  __main__.py
+  _version.py
+  cli.py
+  errors.py
+  mesh.py
+  phantom.py
+  superquadric.py
+  )
+
+set(MODULE_PYTHON_RESOURCES
+  )
+
+#-----------------------------------------------------------------------------
+ctkMacroCompilePythonScript(
+  TARGET_NAME ${MODULE_NAME}
+  SCRIPTS "${MODULE_PYTHON_SCRIPTS}"
+  RESOURCES "${MODULE_PYTHON_RESOURCES}"
+  DESTINATION_DIR ${CMAKE_BINARY_DIR}/${Slicer_QTSCRIPTEDMODULES_LIB_DIR}/${MODULE_NAME}
+  INSTALL_DIR ${Slicer_INSTALL_QTSCRIPTEDMODULES_LIB_DIR}/${MODULE_NAME}
+  NO_INSTALL_SUBDIR
+  )

@@ -1,0 +1,554 @@
+"""Triangle meshes: the `Mesh` type, file I/O through VTK, cleaning and topology.
+
+Coordinates are millimetres in physical LPS (as ITK and Slicer's model files use them).
+Legacy ``.vtk`` files are written with Slicer's ``SPACE=LPS`` header; a file whose header
+says ``SPACE=RAS`` is converted to LPS on reading.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy import sparse
+from scipy.sparse import csgraph
+
+from .errors import InputError, MeshError
+
+log = logging.getLogger(__name__)
+
+#: File extensions `read_mesh` and `write_mesh` understand.
+MESH_EXTENSIONS = (".vtk", ".vtp", ".stl", ".ply", ".obj")
+
+
+@dataclass
+class Mesh:
+    """A triangle surface.
+
+    Attributes
+    ----------
+    points : (N, 3) float64 array
+        Vertex coordinates in mm (LPS).
+    faces : (M, 3) int64 array
+        Vertex indices of each triangle, counter-clockwise seen from outside.
+    point_data, cell_data : dict of str to ndarray
+        Per-vertex arrays (first axis N) and per-triangle arrays (first axis M).
+    """
+
+    points: np.ndarray
+    faces: np.ndarray
+    point_data: dict = field(default_factory=dict)
+    cell_data: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.points = np.ascontiguousarray(self.points, dtype=np.float64).reshape(-1, 3)
+        self.faces = np.ascontiguousarray(self.faces, dtype=np.int64).reshape(-1, 3)
+        for name, arr in self.point_data.items():
+            if len(arr) != len(self.points):
+                raise MeshError(f"point_data[{name!r}] has {len(arr)} rows but the mesh has "
+                                f"{len(self.points)} points; give one value per point.")
+        for name, arr in self.cell_data.items():
+            if len(arr) != len(self.faces):
+                raise MeshError(f"cell_data[{name!r}] has {len(arr)} rows but the mesh has "
+                                f"{len(self.faces)} triangles; give one value per triangle.")
+
+    # ------------------------------------------------------------------ basics
+    @property
+    def n_points(self) -> int:
+        return len(self.points)
+
+    @property
+    def n_faces(self) -> int:
+        return len(self.faces)
+
+    def copy(self) -> "Mesh":
+        return Mesh(self.points.copy(), self.faces.copy(),
+                    {k: np.array(v, copy=True) for k, v in self.point_data.items()},
+                    {k: np.array(v, copy=True) for k, v in self.cell_data.items()})
+
+    def transformed(self, rotation: np.ndarray, translation=(0.0, 0.0, 0.0)) -> "Mesh":
+        """Rigidly moved copy: ``x -> rotation @ x + translation`` (normals stay outward)."""
+        out = self.copy()
+        out.points = self.points @ np.asarray(rotation, float).T + np.asarray(translation, float)
+        return out
+
+    def bounds(self) -> np.ndarray:
+        """(2, 3) array of the minimum and maximum corner in mm."""
+        return np.stack([self.points.min(axis=0), self.points.max(axis=0)])
+
+    # ------------------------------------------------------------- geometry
+    def _face_cross(self) -> np.ndarray:
+        p = self.points
+        f = self.faces
+        return np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]])
+
+    def face_areas(self) -> np.ndarray:
+        """Triangle areas in mm^2."""
+        return 0.5 * np.linalg.norm(self._face_cross(), axis=1)
+
+    def face_normals(self) -> np.ndarray:
+        """Unit normals of the triangles (right-hand rule); zero for degenerate triangles."""
+        c = self._face_cross()
+        n = np.linalg.norm(c, axis=1, keepdims=True)
+        return np.divide(c, n, out=np.zeros_like(c), where=n > 0)
+
+    def face_centroids(self) -> np.ndarray:
+        return self.points[self.faces].mean(axis=1)
+
+    def vertex_areas(self) -> np.ndarray:
+        """Area in mm^2 attributed to each vertex (a third of each incident triangle).
+
+        Used as a quadrature weight so that densely meshed regions do not dominate fits.
+        """
+        a = np.repeat(self.face_areas() / 3.0, 3)
+        return np.bincount(self.faces.ravel(), weights=a, minlength=self.n_points)
+
+    def vertex_normals(self) -> np.ndarray:
+        """Area-weighted unit vertex normals."""
+        c = self._face_cross()  # length = 2 * area, so the sum is area weighted
+        n = np.zeros_like(self.points)
+        for k in range(3):
+            np.add.at(n, self.faces[:, k], c)
+        norm = np.linalg.norm(n, axis=1, keepdims=True)
+        return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+
+    def signed_volume(self) -> float:
+        """Enclosed volume in mm^3; positive when a closed surface is oriented outward."""
+        p = self.points[self.faces]
+        return float(np.einsum("ij,ij->i", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum() / 6.0)
+
+    def area(self) -> float:
+        return float(self.face_areas().sum())
+
+    # -------------------------------------------------------------- topology
+    def edges(self) -> tuple[np.ndarray, np.ndarray]:
+        """Unique undirected edges and, for each, how many triangles use it.
+
+        Returns
+        -------
+        edges : (E, 2) int64, sorted vertex pairs
+        counts : (E,) int64
+        """
+        e = np.sort(self.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        uniq, counts = np.unique(e, axis=0, return_counts=True)
+        return uniq, counts
+
+    def euler_characteristic(self) -> int:
+        """V - E + F over the vertices that triangles use."""
+        edges, _ = self.edges()
+        n_used = len(np.unique(self.faces))
+        return int(n_used - len(edges) + self.n_faces)
+
+    def is_closed(self) -> bool:
+        _, counts = self.edges()
+        return bool(np.all(counts == 2))
+
+    def non_manifold_edges(self) -> np.ndarray:
+        """(K, 2) edges used by more than two triangles."""
+        edges, counts = self.edges()
+        return edges[counts > 2]
+
+    def genus(self) -> int:
+        """Genus of a closed, connected surface (0 sphere, 1 torus).
+
+        Raises
+        ------
+        MeshError
+            If the surface is open or in several pieces, where genus is not defined.
+        """
+        if not self.is_closed():
+            raise MeshError("genus is defined for a closed surface, but this mesh has "
+                            f"{len(self.boundary_loops())} boundary loop(s); close it or use "
+                            "euler_characteristic().")
+        n_comp = int(self.face_components().max()) + 1 if self.n_faces else 0
+        if n_comp != 1:
+            raise MeshError(f"genus is defined for one connected surface, but this mesh has "
+                            f"{n_comp} pieces; split it with split_components() first.")
+        return (2 - self.euler_characteristic()) // 2
+
+    def face_adjacency(self) -> sparse.csr_matrix:
+        """Sparse (M, M) matrix linking triangles that share an edge."""
+        m = self.n_faces
+        e = np.sort(self.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        face_of = np.repeat(np.arange(m), 3)
+        key = e[:, 0] * np.int64(self.n_points) + e[:, 1]
+        order = np.argsort(key, kind="stable")
+        key_sorted = key[order]
+        same = key_sorted[1:] == key_sorted[:-1]
+        a = face_of[order[:-1][same]]
+        b = face_of[order[1:][same]]
+        data = np.ones(2 * len(a), dtype=np.int8)
+        return sparse.csr_matrix((data, (np.r_[a, b], np.r_[b, a])), shape=(m, m))
+
+    def face_components(self) -> np.ndarray:
+        """(M,) component index of each triangle (edge-connected)."""
+        if self.n_faces == 0:
+            return np.zeros(0, dtype=np.int64)
+        _, labels = csgraph.connected_components(self.face_adjacency(), directed=False)
+        return labels.astype(np.int64)
+
+    def split_components(self) -> list["Mesh"]:
+        """The edge-connected pieces, largest (by triangle count) first."""
+        labels = self.face_components()
+        order = np.argsort(-np.bincount(labels), kind="stable")
+        return [self.submesh(labels == k)[0] for k in order]
+
+    def submesh(self, face_mask: np.ndarray) -> tuple["Mesh", np.ndarray]:
+        """Triangles selected by a mask, with the unused vertices dropped.
+
+        Returns
+        -------
+        mesh : Mesh
+        vertex_map : (n,) int64
+            Index in this mesh of each vertex of the sub-mesh.
+        """
+        face_mask = np.asarray(face_mask)
+        faces = self.faces[face_mask]
+        used = np.unique(faces)
+        remap = np.full(self.n_points, -1, dtype=np.int64)
+        remap[used] = np.arange(len(used))
+        sub = Mesh(self.points[used], remap[faces],
+                   {k: v[used] for k, v in self.point_data.items()},
+                   {k: v[face_mask] for k, v in self.cell_data.items()})
+        return sub, used
+
+    def boundary_loops(self) -> list[np.ndarray]:
+        """Closed loops of boundary edges, each an ordered array of vertex indices.
+
+        Boundary edges are those used by exactly one triangle. Loops follow the direction of
+        the triangles' edges. Where a vertex touches several boundary loops (a pinch) the
+        chaining picks one continuation; such vertices are rare in clean meshes.
+        """
+        f = self.faces
+        directed = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+        und = np.sort(directed, axis=1)
+        key = und[:, 0] * np.int64(self.n_points) + und[:, 1]
+        _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+        boundary = directed[counts[inv] == 1]
+        if len(boundary) == 0:
+            return []
+        nxt = {}
+        for a, b in boundary:
+            nxt.setdefault(int(a), []).append(int(b))
+        loops = []
+        remaining = {int(a) for a in boundary[:, 0]}
+        while remaining:
+            start = min(remaining)
+            loop = [start]
+            remaining.discard(start)
+            cur = start
+            while True:
+                cands = nxt.get(cur, [])
+                if not cands:
+                    break
+                n = cands.pop()
+                if n == start:
+                    break
+                loop.append(n)
+                remaining.discard(n)
+                cur = n
+            loops.append(np.asarray(loop, dtype=np.int64))
+        return loops
+
+    # ------------------------------------------------------------ validation
+    def validate(self, require_manifold: bool = True) -> "Mesh":
+        """Check the mesh can be analysed; returns self, or raises `MeshError`.
+
+        Checks: not empty, finite coordinates, indices in range and, optionally, that no
+        edge is shared by more than two triangles.
+        """
+        if self.n_points == 0 or self.n_faces == 0:
+            raise MeshError(f"the mesh is empty ({self.n_points} points, {self.n_faces} "
+                            "triangles); check the file or the segmentation it came from.")
+        bad = ~np.isfinite(self.points).all(axis=1)
+        if bad.any():
+            idx = np.flatnonzero(bad)
+            raise MeshError(f"{bad.sum()} point(s) have NaN or infinite coordinates (first "
+                            f"indices {idx[:5].tolist()}); remove or repair them before analysis.")
+        if self.faces.min() < 0 or self.faces.max() >= self.n_points:
+            raise MeshError(f"triangle indices range over [{self.faces.min()}, "
+                            f"{self.faces.max()}] but there are {self.n_points} points.")
+        if require_manifold:
+            nm = self.non_manifold_edges()
+            if len(nm):
+                where = self.points[nm[:5]].mean(axis=1).round(2).tolist()
+                raise MeshError(f"{len(nm)} non-manifold edge(s) (shared by more than two "
+                                f"triangles), e.g. at {where} mm; separate the touching "
+                                "surfaces or remesh (e.g. re-export the segment as a surface).")
+        return self
+
+
+# ---------------------------------------------------------------- cleaning
+def clean_mesh(mesh: Mesh, tolerance: float = 0.0, orient: bool = True) -> Mesh:
+    """Merge duplicate points, drop degenerate and duplicate triangles, orient consistently.
+
+    Parameters
+    ----------
+    mesh : Mesh
+    tolerance : float
+        Points closer than this (mm) are merged; 0 merges only identical points.
+    orient : bool
+        Make triangle orientation consistent in each connected piece and, for closed pieces,
+        point the normals outward (positive enclosed volume).
+
+    Returns
+    -------
+    Mesh
+        A new mesh. Point data of merged points is taken from the first of them; cell data
+        follows the triangles kept.
+    """
+    pts = mesh.points
+    if tolerance > 0:
+        keyed = np.round(pts / tolerance).astype(np.int64)
+        _, first, inv = np.unique(keyed, axis=0, return_index=True, return_inverse=True)
+    else:
+        _, first, inv = np.unique(pts, axis=0, return_index=True, return_inverse=True)
+    # Number merged points by first occurrence so a mesh without duplicates keeps its order.
+    order = np.argsort(first, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    first = first[order]
+    inv = rank[inv.ravel()]
+    faces = inv[mesh.faces]
+    ok = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+    srt = np.sort(faces, axis=1)
+    _, keep_first = np.unique(srt, axis=0, return_index=True)
+    unique_mask = np.zeros(len(faces), bool)
+    unique_mask[keep_first] = True
+    keep = ok & unique_mask
+    out = Mesh(pts[first], faces[keep],
+               {k: np.asarray(v)[first] for k, v in mesh.point_data.items()},
+               {k: np.asarray(v)[keep] for k, v in mesh.cell_data.items()})
+    # Drop points no triangle uses.
+    out, _ = out.submesh(np.ones(out.n_faces, bool))
+    # Zero-area triangles with three distinct vertices are degenerate too.
+    areas = out.face_areas()
+    scale = np.ptp(out.points, axis=0).max() if out.n_points else 1.0
+    degenerate = areas <= (1e-12 * scale) ** 2
+    if degenerate.any():
+        out, _ = out.submesh(~degenerate)
+    if orient:
+        out = orient_consistently(out)
+    return out
+
+
+def orient_consistently(mesh: Mesh) -> Mesh:
+    """Flip triangles so neighbours agree; closed pieces end up with outward normals.
+
+    A breadth-first walk over the triangle adjacency of each piece propagates the
+    orientation of its first triangle; a closed piece whose enclosed volume comes out
+    negative is then flipped whole.
+    """
+    faces = mesh.faces.copy()
+    m = len(faces)
+    if m == 0:
+        return mesh.copy()
+    directed = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    und = np.sort(directed, axis=1)
+    key = und[:, 0] * np.int64(mesh.n_points) + und[:, 1]
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    same = np.flatnonzero(ks[1:] == ks[:-1])
+    ha, hb = order[same], order[same + 1]  # half-edge pairs sharing an edge
+    fa, fb = ha // 3, hb // 3
+    # Two neighbours agree when they traverse the shared edge in opposite directions.
+    disagree = directed[ha, 0] == directed[hb, 0]
+    adj = sparse.csr_matrix((np.ones(2 * len(fa)), (np.r_[fa, fb], np.r_[fb, fa])), shape=(m, m))
+    n_comp, comp = csgraph.connected_components(adj, directed=False)
+    # Spanning forest: each triangle's parent in a breadth-first walk from its piece's root.
+    parent = np.arange(m)
+    for c in range(n_comp):
+        start = int(np.argmax(comp == c))
+        _, pred = csgraph.breadth_first_order(adj, start, directed=False, return_predecessors=True)
+        reached = pred >= 0
+        parent[reached] = pred[reached]
+    # Relation of each triangle to its parent, looked up among the shared-edge pairs.
+    pair_key = np.r_[fa * np.int64(m) + fb, fb * np.int64(m) + fa]
+    pair_rel = np.r_[disagree, disagree]
+    srt = np.argsort(pair_key)
+    pair_key, pair_rel = pair_key[srt], pair_rel[srt]
+    child = np.flatnonzero(parent != np.arange(m))
+    pos = np.searchsorted(pair_key, child * np.int64(m) + parent[child])
+    flip = np.zeros(m, bool)
+    flip[child] = pair_rel[pos]
+    # Parity to the root by pointer doubling (log depth vectorised steps).
+    anc = parent.copy()
+    while np.any(anc != anc[anc]):
+        flip = flip ^ flip[anc]
+        anc = anc[anc]
+    faces[flip] = faces[flip][:, ::-1]
+    out = Mesh(mesh.points, faces, dict(mesh.point_data), dict(mesh.cell_data))
+    # Outward orientation for each closed piece.
+    for c in range(n_comp):
+        sel = comp == c
+        piece, _ = out.submesh(sel)
+        if piece.is_closed() and piece.signed_volume() < 0:
+            faces[sel] = faces[sel][:, ::-1]
+    return Mesh(mesh.points, faces, dict(mesh.point_data), dict(mesh.cell_data))
+
+
+# ---------------------------------------------------------------- VTK bridge
+def to_vtk(mesh: Mesh):
+    """Convert to ``vtkPolyData`` (point and cell data as named arrays)."""
+    from vtkmodules.util import numpy_support as ns
+    from vtkmodules.vtkCommonCore import vtkPoints
+    from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData
+
+    poly = vtkPolyData()
+    pts = vtkPoints()
+    pts.SetData(ns.numpy_to_vtk(np.ascontiguousarray(mesh.points), deep=True))
+    poly.SetPoints(pts)
+    cells = vtkCellArray()
+    offsets = np.arange(0, 3 * mesh.n_faces + 1, 3, dtype=np.int64)
+    cells.SetData(ns.numpy_to_vtkIdTypeArray(offsets, deep=True),
+                  ns.numpy_to_vtkIdTypeArray(np.ascontiguousarray(mesh.faces.ravel()), deep=True))
+    poly.SetPolys(cells)
+    for target, data in ((poly.GetPointData(), mesh.point_data), (poly.GetCellData(), mesh.cell_data)):
+        for name, arr in data.items():
+            arr = np.ascontiguousarray(arr)
+            if arr.dtype == np.bool_:
+                arr = arr.astype(np.uint8)
+            va = ns.numpy_to_vtk(arr, deep=True)
+            va.SetName(name)
+            target.AddArray(va)
+    return poly
+
+
+def from_vtk(poly) -> Mesh:
+    """Convert a ``vtkPolyData`` to a `Mesh`; polygons are triangulated, lines dropped."""
+    from vtkmodules.util import numpy_support as ns
+    from vtkmodules.vtkFiltersCore import vtkTriangleFilter
+
+    if poly is None or poly.GetNumberOfPoints() == 0:
+        raise MeshError("the surface has no points; check the file or the node it came from.")
+    polys = poly.GetPolys()
+    needs_triangulation = poly.GetNumberOfStrips() > 0
+    if not needs_triangulation and polys.GetNumberOfCells():
+        offsets = ns.vtk_to_numpy(polys.GetOffsetsArray())
+        needs_triangulation = bool(np.any(np.diff(offsets) != 3))
+    if needs_triangulation:
+        tri = vtkTriangleFilter()
+        tri.SetInputData(poly)
+        tri.PassLinesOff()
+        tri.PassVertsOff()
+        tri.Update()
+        poly = tri.GetOutput()
+        polys = poly.GetPolys()
+    points = ns.vtk_to_numpy(poly.GetPoints().GetData()).astype(np.float64)
+    n_polys = polys.GetNumberOfCells()
+    faces = ns.vtk_to_numpy(polys.GetConnectivityArray()).astype(np.int64).reshape(-1, 3)
+    # Cells of a polydata are ordered verts, lines, polys, strips: keep the polys' rows.
+    n_verts = poly.GetNumberOfVerts()
+    n_lines = poly.GetNumberOfLines()
+    point_data, cell_data = {}, {}
+    pd = poly.GetPointData()
+    for i in range(pd.GetNumberOfArrays()):
+        arr = pd.GetArray(i)
+        if arr is not None and arr.GetName():
+            point_data[arr.GetName()] = ns.vtk_to_numpy(arr).copy()
+    cd = poly.GetCellData()
+    for i in range(cd.GetNumberOfArrays()):
+        arr = cd.GetArray(i)
+        if arr is not None and arr.GetName():
+            vals = ns.vtk_to_numpy(arr)
+            cell_data[arr.GetName()] = vals[n_verts + n_lines:n_verts + n_lines + n_polys].copy()
+    return Mesh(points, faces, point_data, cell_data)
+
+
+# ---------------------------------------------------------------- file I/O
+def _check_extension(path: Path) -> str:
+    ext = path.suffix.lower()
+    if ext not in MESH_EXTENSIONS:
+        raise InputError(f"unknown mesh file extension {ext!r} in {str(path)!r}; use one of "
+                         f"{', '.join(MESH_EXTENSIONS)}.")
+    return ext
+
+
+def read_mesh(path) -> Mesh:
+    """Read a triangle surface from .vtk, .vtp, .stl, .ply or .obj.
+
+    Legacy .vtk files whose header says ``SPACE=RAS`` are converted to LPS.
+
+    Raises
+    ------
+    InputError
+        Missing file or unknown extension.
+    MeshError
+        The file holds no triangles or has non-finite coordinates.
+    """
+    path = Path(path)
+    ext = _check_extension(path)
+    if not path.is_file():
+        raise InputError(f"mesh file {str(path)!r} does not exist; check the path.")
+    from vtkmodules import vtkIOGeometry, vtkIOLegacy, vtkIOPLY, vtkIOXML
+
+    reader = {
+        ".vtk": vtkIOLegacy.vtkPolyDataReader,
+        ".vtp": vtkIOXML.vtkXMLPolyDataReader,
+        ".stl": vtkIOGeometry.vtkSTLReader,
+        ".ply": vtkIOPLY.vtkPLYReader,
+        ".obj": vtkIOGeometry.vtkOBJReader,
+    }[ext]()
+    reader.SetFileName(str(path))
+    if ext == ".vtk":
+        reader.ReadAllScalarsOn()
+        reader.ReadAllVectorsOn()
+        reader.ReadAllFieldsOn()
+    reader.Update()
+    poly = reader.GetOutput()
+    if poly is None or poly.GetNumberOfPoints() == 0 or poly.GetNumberOfPolys() + poly.GetNumberOfStrips() == 0:
+        raise MeshError(f"{str(path)!r} holds no triangles (empty or unreadable); export the "
+                        "surface again or check that it is a surface mesh.")
+    mesh = from_vtk(poly)
+    if ext == ".vtk":
+        header = (reader.GetHeader() or "").upper()
+        if "SPACE=RAS" in header:
+            mesh.points[:, :2] *= -1.0
+    bad = ~np.isfinite(mesh.points).all(axis=1)
+    if bad.any():
+        raise MeshError(f"{str(path)!r} has {bad.sum()} point(s) with NaN or infinite "
+                        "coordinates; repair the file before analysis.")
+    return mesh
+
+
+def write_mesh(mesh: Mesh, path) -> Path:
+    """Write a mesh by extension; point/cell data kept in .vtk and .vtp.
+
+    The file is written next to its destination and renamed into place, so a failed write
+    never leaves a half-written file.
+    """
+    path = Path(path)
+    ext = _check_extension(path)
+    if mesh.n_faces == 0:
+        raise MeshError(f"refusing to write an empty mesh to {str(path)!r}.")
+    from vtkmodules import vtkIOGeometry, vtkIOLegacy, vtkIOPLY, vtkIOXML
+
+    poly = to_vtk(mesh)
+    writer = {
+        ".vtk": vtkIOLegacy.vtkPolyDataWriter,
+        ".vtp": vtkIOXML.vtkXMLPolyDataWriter,
+        ".stl": vtkIOGeometry.vtkSTLWriter,
+        ".ply": vtkIOPLY.vtkPLYWriter,
+        ".obj": vtkIOGeometry.vtkOBJWriter,
+    }[ext]()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{ext}")
+    writer.SetFileName(str(tmp))
+    writer.SetInputData(poly)
+    if ext == ".vtk":
+        writer.SetHeader("MitralGeom output. SPACE=LPS")
+        writer.SetFileVersion(42)  # the legacy version Slicer and most tools read
+        writer.SetFileTypeToBinary()
+    elif ext in (".stl", ".ply"):
+        writer.SetFileTypeToBinary()
+    elif ext == ".vtp":
+        writer.SetDataModeToBinary()
+    ok = writer.Write()
+    if not ok or not tmp.exists():
+        tmp.unlink(missing_ok=True)
+        raise InputError(f"could not write {str(path)!r}; check the folder exists and is writable.")
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,83 @@
+"""Side-by-side benchmark harness: run ours and a baseline in one process, print a ratio.
+
+Each benchmark script under Testing/Benchmarks/ builds its inputs once, then calls
+`compare` with the project's function and the baseline's. Times are medians over repeats;
+peak memory is the resident-set growth measured while each function runs (tracemalloc
+misses memory allocated by C extensions such as VTK, FINUFFT and ITK).
+"""
+
+from __future__ import annotations
+
+import gc
+import resource
+import statistics
+import threading
+import time
+from dataclasses import dataclass
+
+
+def _rss_bytes() -> int:
+    try:
+        with open("/proc/self/statm") as fh:
+            return int(fh.read().split()[1]) * resource.getpagesize()
+    except OSError:  # not Linux: fall back to the process' peak so far
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+@dataclass
+class Timing:
+    name: str
+    median_s: float
+    times_s: list
+    peak_mb: float
+    result: object
+
+
+def measure(name: str, fn, repeat: int = 3) -> Timing:
+    """Median wall time of ``fn()`` over ``repeat`` runs and its peak extra resident memory."""
+    times, peaks, result = [], [], None
+    for _ in range(repeat):
+        gc.collect()
+        base = _rss_bytes()
+        peak = [base]
+        done = threading.Event()
+
+        def sample():
+            while not done.is_set():
+                peak[0] = max(peak[0], _rss_bytes())
+                time.sleep(0.005)
+
+        sampler = threading.Thread(target=sample, daemon=True)
+        sampler.start()
+        t0 = time.perf_counter()
+        result = fn()
+        times.append(time.perf_counter() - t0)
+        done.set()
+        sampler.join()
+        peak[0] = max(peak[0], _rss_bytes())
+        peaks.append((peak[0] - base) / 2**20)
+    return Timing(name, statistics.median(times), times, max(peaks), result)
+
+
+def compare(title: str, ours, baseline, repeat: int = 3, baseline_repeat: int | None = None):
+    """Run both, print a table and the speed ratio baseline/ours; returns both timings."""
+    a = measure("ours", ours, repeat)
+    b = measure("baseline", baseline, baseline_repeat or repeat)
+    print(f"\n== {title}")
+    for t in (a, b):
+        print(f"  {t.name:<9} median {t.median_s:9.4f} s   peak +{t.peak_mb:8.1f} MB   runs {['%.3f' % x for x in t.times_s]}")
+    print(f"  ratio baseline/ours = {b.median_s / a.median_s:.2f}x")
+    return a, b
+
+
+def report_single(title: str, fn, repeat: int = 3, limit_s: float | None = None,
+                  limit_mb: float | None = None) -> Timing:
+    """Time one function against an absolute target, printing pass/miss (no assertion)."""
+    t = measure(title, fn, repeat)
+    verdict = []
+    if limit_s is not None:
+        verdict.append(f"time {'ok' if t.median_s <= limit_s else 'MISSED'} (target {limit_s} s)")
+    if limit_mb is not None:
+        verdict.append(f"memory {'ok' if t.peak_mb <= limit_mb else 'MISSED'} (target {limit_mb} MB)")
+    print(f"\n== {title}\n  median {t.median_s:.4f} s, peak +{t.peak_mb:.1f} MB  {'; '.join(verdict)}")
+    return t
