@@ -11,7 +11,10 @@ set(MODULE_PYTHON_SCRIPTS
   _version.py
   cli.py
   errors.py
+  imaging.py
+  measures.py
   mesh.py
+  partition.py
   phantom.py
   superquadric.py
   )

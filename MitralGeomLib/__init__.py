@@ -10,8 +10,20 @@ from .mesh import Mesh, clean_mesh, read_mesh, write_mesh
 from .phantom import Phantom, PhantomShape, PhantomTruth, make_phantom
 from .superquadric import Superquadric
 
+from pathlib import Path as _Path
+
+
+def sample_data_path(name: str = "") -> _Path:
+    """Path of the sample data shipped in Resources/SampleData (or one file in it)."""
+    here = _Path(__file__).resolve().parent
+    for root in (here.parent / "Resources" / "SampleData", here / "Resources" / "SampleData"):
+        if root.is_dir():
+            return root / name
+    raise InputError("MitralGeom's sample data folder (Resources/SampleData) was not found next to "
+                     "the library; use a source checkout or pass the file path yourself.")
+
 __all__ = [
     "__version__", "MitralGeomError", "InputError", "MeshError", "FitError", "StageError",
     "Mesh", "read_mesh", "write_mesh", "clean_mesh",
-    "Superquadric", "make_phantom", "Phantom", "PhantomShape", "PhantomTruth",
+    "Superquadric", "make_phantom", "sample_data_path", "Phantom", "PhantomShape", "PhantomTruth",
 ]

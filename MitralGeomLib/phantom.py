@@ -49,7 +49,7 @@ class PhantomShape:
     scallop_eta: float = 0.025
     scallops: int = 6
     #: medial deviation: terms (amplitude mm, k, l, phase) of amp*cos(k u + l omega + phase)
-    medial_terms: tuple = ((0.25, 0, 2, 0.0), (0.2, 1, 1, 0.0), (0.1, 2, -3, -np.pi / 2))
+    medial_terms: tuple = ((0.25, 0, 2, 0.0), (0.2, 1, 2, 0.0), (0.1, 2, -3, -np.pi / 2))
     #: thickness: mean and terms as for the medial deviation
     thickness_mean: float = 1.1
     thickness_terms: tuple = ((0.25, 0, 1, 0.0), (0.15, 1, 0, -np.pi / 2), (0.1, 1, 3, 0.0))

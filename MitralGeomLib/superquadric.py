@@ -279,3 +279,595 @@ def grid_faces(n_rows: int, n_cols: int, periodic_columns: bool = False,
     v11 = R1 * n_cols + C1
     v10 = R1 * n_cols + C
     return np.concatenate([np.stack([v00, v01, v11], 1), np.stack([v00, v11, v10], 1)]).astype(np.int64)
+
+
+# ============================================================== projection
+@dataclass
+class Projection:
+    """Closest points on a superquadric.
+
+    Attributes
+    ----------
+    foot : (N, 3) closest points, input coordinates (mm)
+    distance : (N,) signed distance, mm; positive outside (F > 1), the ventricular side
+    eta, omega : (N,) parameters of the foot points
+    converged : (N,) bool
+    iterations : int, outer iterations used by the slowest point
+    """
+
+    foot: np.ndarray
+    distance: np.ndarray
+    eta: np.ndarray
+    omega: np.ndarray
+    converged: np.ndarray
+    iterations: int
+
+
+def _radial_and_gradient(sq: "Superquadric", local: np.ndarray, floor: float):
+    """rho = F^(e1/2) (homogeneous of degree 1: the radial scale) and grad rho, valve frame.
+
+    Coordinates are kept away from exact zero (by ``floor`` mm) so that negative powers
+    stay finite; that moves a point by far less than any tolerance used here.
+    """
+    e1, e2 = sq.e1, sq.e2
+    ax = np.maximum(np.abs(local[:, 0]), floor) * (1 / sq.a1)
+    ay = np.maximum(np.abs(local[:, 1]), floor) * (1 / sq.a2)
+    az = np.maximum(np.abs(local[:, 2]), floor) * (1 / sq.a3)
+    px = ax ** (2 / e2)
+    py = ay ** (2 / e2)
+    s = px + py
+    g = s ** (e2 / e1)
+    c = az ** (2 / e1)
+    f = g + c
+    rho = f ** (e1 / 2)
+    # d rho / d x = (e1/2) F^(e1/2 - 1) dF/dx with dF/dx = (2/e1) (G/S) (px / x), and so on
+    k = rho / f
+    kgs = k * (g / s)
+    grad = np.empty_like(local)
+    grad[:, 0] = np.copysign(kgs * px / (ax * sq.a1), local[:, 0])
+    grad[:, 1] = np.copysign(kgs * py / (ay * sq.a2), local[:, 1])
+    grad[:, 2] = np.copysign(k * c / (az * sq.a3), local[:, 2])
+    return rho, grad
+
+
+def project_local(sq: "Superquadric", local: np.ndarray, tol: float = 1e-9, max_iter: int = 200):
+    """Closest points in the valve frame; see `Superquadric.project`.
+
+    Radial start ``x F^(-e1/2)``; then, repeatedly, take the normal at the current foot,
+    find where the line through the point along that normal meets the surface (Newton on
+    the degree-1 radial function, a safeguarded step), and move the foot there. At the
+    fixed point the residual is parallel to the normal. Only unconverged points are worked.
+    """
+    x = np.asarray(local, float)
+    n_pts = len(x)
+    scale = max(sq.a1, sq.a2, sq.a3)
+    floor = 1e-12 * scale
+    rho, _ = _radial_and_gradient(sq, x, floor)
+    foot = x / np.where(rho > 0, rho, 1.0)[:, None]
+    converged = np.zeros(n_pts, bool)
+    step_cap = 0.25 * min(sq.a1, sq.a2, sq.a3)
+    _, grad = _radial_and_gradient(sq, foot, floor)
+    # Working copies of the unconverged points, compacted when enough have finished.
+    idx, xa, ya = np.arange(n_pts), x, foot.copy()
+    done_a = np.zeros(n_pts, bool)
+    it = 0
+    for it in range(1, max_iter + 1):
+        n = grad / np.sqrt(np.einsum("ij,ij->i", grad, grad))[:, None]
+        # Closest point of the normal line to the current foot, then one Newton step along
+        # the line onto the surface. The gradient found there gives the next normal: one
+        # evaluation per iteration, and at the fixed point it is the normal at the foot.
+        t = np.einsum("ij,ij->i", ya - xa, n)
+        q = xa + t[:, None] * n
+        r, grad = _radial_and_gradient(sq, q, floor)
+        slope = np.einsum("ij,ij->i", grad, n)
+        slope = np.where(np.abs(slope) > 1e-12, slope, 1e-12)
+        dt = np.clip(-(r - 1.0) / slope, -step_cap, step_cap)
+        new = q + dt[:, None] * n
+        step = new - ya
+        moved2 = np.einsum("ij,ij->i", step, step)
+        ya = new
+        done_a |= (moved2 <= (tol * scale) ** 2) & (np.abs(dt) <= tol * scale)
+        n_done = np.count_nonzero(done_a)
+        if n_done == len(idx) or it == max_iter:
+            break
+        if n_done > 0.25 * len(idx):
+            fin = idx[done_a]
+            foot[fin] = ya[done_a]
+            converged[fin] = True
+            keep = ~done_a
+            idx, xa, ya, grad = idx[keep], xa[keep], ya[keep], grad[keep]
+            done_a = np.zeros(len(idx), bool)
+    foot[idx] = ya
+    converged[idx[done_a]] = True
+    _, grad = _radial_and_gradient(sq, foot, floor)
+    n = grad / np.linalg.norm(grad, axis=1, keepdims=True)
+    distance = np.einsum("ij,ij->i", x - foot, n)
+    return foot, distance, converged, it
+
+
+def _superquadric_project(self, points, tol: float = 1e-9, max_iter: int = 200) -> Projection:
+    """Closest points on the superquadric (thesis Fig. 17), vectorised.
+
+    Parameters
+    ----------
+    points : (N, 3) input coordinates, mm
+    tol : float
+        Convergence on the foot's movement, relative to the largest semi-axis
+        (1e-9 is 2e-8 mm for a 20 mm valve).
+
+    Returns
+    -------
+    Projection
+        Foot points, signed distances (positive outside), (eta, omega), converged flags.
+    """
+    pts = np.asarray(points, float).reshape(-1, 3)
+    if not np.isfinite(pts).all():
+        raise InputError("points to project contain NaN or infinite coordinates; remove them first.")
+    local = self.to_local(pts)
+    foot, distance, converged, it = project_local(self, local, tol, max_iter)
+    eta, omega = self.parameters_of_local(foot)
+    return Projection(self.to_input(foot), distance, eta, omega, converged, it)
+
+
+Superquadric.project = _superquadric_project
+
+
+# ================================================================== fitting
+#: Default tolerances of the thesis' Table 3 (MATLAB's trust-region-reflective settings).
+THESIS_TOLERANCES = {"max_nfev": 1000, "ftol": 1e-15, "xtol": 1e-13}
+
+POSE_MODES = ("thesis", "z-axis", "free")
+OBJECTIVES = ("thesis", "solina", "radial")
+_SHAPE = ("a1", "a2", "a3", "e1", "e2", "theta")
+
+
+@dataclass
+class FitReport:
+    """How a superquadric fit went (all lengths in mm)."""
+
+    mode: str
+    objective_name: str
+    loss: str
+    objective: float  # 0.5 * sum of (weighted, loss-transformed) squared residuals, all points
+    rms_radial_mm: float
+    p95_radial_mm: float
+    iterations: int  # residual evaluations of the final polish
+    status: str  # the optimiser's convergence reason
+    starts: int  # starting poses tried
+    n_points: int
+    n_fit_points: int  # points in the subsample used for the multi-start
+    flipped_to_atrium_up: bool = False
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def _axis_rotation(axis: np.ndarray, about: int, angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    if about == 0:
+        return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def _d_axis_rotation(about: int, angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    if about == 0:
+        return np.array([[0, 0, 0], [0, -s, -c], [0, c, -s]])
+    return np.array([[-s, 0, c], [0, 0, 0], [-c, 0, -s]])
+
+
+class _Model:
+    """Parameter vector <-> superquadric for one pose mode, with residuals and Jacobian.
+
+    Vector layout: a1 a2 a3 e1 e2 theta, then z0 (thesis) | x0 y0 z0 (z-axis) |
+    x0 y0 z0 alpha beta (free, tilt = base @ Rx(alpha) @ Ry(beta)).
+    """
+
+    def __init__(self, mode: str, objective: str, base_tilt=np.eye(3)):
+        self.mode, self.objective = mode, objective
+        self.base = np.asarray(base_tilt, float)
+
+    def n_params(self) -> int:
+        return {"thesis": 7, "z-axis": 9, "free": 11}[self.mode]
+
+    def unpack(self, p):
+        a1, a2, a3, e1, e2, theta = p[:6]
+        if self.mode == "thesis":
+            centre, alpha, beta = np.array([0.0, 0.0, p[6]]), 0.0, 0.0
+        elif self.mode == "z-axis":
+            centre, alpha, beta = np.asarray(p[6:9]), 0.0, 0.0
+        else:
+            centre, alpha, beta = np.asarray(p[6:9]), p[9], p[10]
+        return a1, a2, a3, e1, e2, theta, centre, alpha, beta
+
+    def tilt(self, alpha, beta):
+        return self.base @ _axis_rotation(None, 0, alpha) @ _axis_rotation(None, 1, beta)
+
+    def superquadric(self, p) -> Superquadric:
+        a1, a2, a3, e1, e2, theta, centre, alpha, beta = self.unpack(p)
+        return Superquadric(a1, a2, a3, e1, e2, theta, centre, self.tilt(alpha, beta))
+
+    def residuals(self, p, X, sqrt_w, jac: bool = False):
+        a1, a2, a3, e1, e2, theta, centre, alpha, beta = self.unpack(p)
+        rx, ry = _axis_rotation(None, 0, alpha), _axis_rotation(None, 1, beta)
+        rz = rotation_z(theta)
+        M = self.base @ rx @ ry @ rz
+        q = X - centre
+        L = q @ M
+        x, y, z = L[:, 0], L[:, 1], L[:, 2]
+        tiny = 1e-300
+        lx = np.log(np.maximum(np.abs(x) * (1 / a1), tiny))
+        ly = np.log(np.maximum(np.abs(y) * (1 / a2), tiny))
+        lz = np.log(np.maximum(np.abs(z) * (1 / a3), tiny))
+        A = np.exp((2 / e2) * lx)
+        B = np.exp((2 / e2) * ly)
+        S = A + B
+        lS = np.log(S)
+        G = np.exp((e2 / e1) * lS)
+        C = np.exp((2 / e1) * lz)
+        F = G + C
+        lF = np.log(F)
+        if self.objective == "radial":  # |x| (1 - F^(-e1/2)), mm
+            rad = np.sqrt(np.einsum("ij,ij->i", L, L))
+            Fm = np.exp(-0.5 * e1 * lF)
+            r = rad * (1.0 - Fm)
+        else:
+            Fe = np.exp(e1 * lF)  # F^e1
+            core = Fe - 1.0
+            K = np.sqrt(a1 * a2) * a3 ** (1 / e1) if self.objective == "thesis" else np.sqrt(a1 * a2 * a3)
+            r = K * core
+        r *= sqrt_w
+        if not jac:
+            return r
+        J = np.empty((len(X), self.n_params()))
+        Gp = (e2 / e1) * G / S  # dG/dS
+        # dF/dL; A/x written as A/|x| sgn(x) with |x| kept off zero
+        dF_dL = np.empty_like(L)
+        dF_dL[:, 0] = np.copysign(Gp * (2 / e2) * A / np.maximum(np.abs(x), tiny), x)
+        dF_dL[:, 1] = np.copysign(Gp * (2 / e2) * B / np.maximum(np.abs(y), tiny), y)
+        dF_dL[:, 2] = np.copysign((2 / e1) * C / np.maximum(np.abs(z), tiny), z)
+        dF_a1 = Gp * (-(2 / e2) / a1) * A
+        dF_a2 = Gp * (-(2 / e2) / a2) * B
+        dF_a3 = (-(2 / e1) / a3) * C
+        dF_e1 = (-e2 / e1 ** 2) * G * lS + (-2 / e1 ** 2) * C * lz
+        dF_e2 = G * lS / e1 + Gp * (A * lx + B * ly) * (-2 / e2 ** 2)
+        if self.objective == "radial":
+            dr_dF = rad * 0.5 * e1 * Fm / F
+            J[:, 0] = dr_dF * dF_a1
+            J[:, 1] = dr_dF * dF_a2
+            J[:, 2] = dr_dF * dF_a3
+            J[:, 3] = dr_dF * dF_e1 + rad * Fm * 0.5 * lF
+            J[:, 4] = dr_dF * dF_e2
+            dr_dL = L * ((1.0 - Fm) / np.maximum(rad, tiny))[:, None] + dr_dF[:, None] * dF_dL
+        else:
+            dr_dF = K * e1 * Fe / F
+            if self.objective == "thesis":
+                dK = (K / (2 * a1), K / (2 * a2), K / (e1 * a3), -K * np.log(a3) / e1 ** 2)
+            else:
+                dK = (K / (2 * a1), K / (2 * a2), K / (2 * a3), 0.0)
+            J[:, 0] = dr_dF * dF_a1 + dK[0] * core
+            J[:, 1] = dr_dF * dF_a2 + dK[1] * core
+            J[:, 2] = dr_dF * dF_a3 + dK[2] * core
+            J[:, 3] = dr_dF * dF_e1 + dK[3] * core + K * Fe * lF
+            J[:, 4] = dr_dF * dF_e2
+            dr_dL = dr_dF[:, None] * dF_dL
+        # Pose: L = (X - c) @ M, so dL/dp = (X - c) @ dM/dp and dL/dc = -M^T.
+        drz = np.array([[-np.sin(theta), -np.cos(theta), 0], [np.cos(theta), -np.sin(theta), 0], [0, 0, 0]])
+        pose = [self.base @ rx @ ry @ drz]
+        if self.mode == "free":
+            pose += [self.base @ _d_axis_rotation(0, alpha) @ ry @ rz, self.base @ rx @ _d_axis_rotation(1, beta) @ rz]
+        # dr/dp = sum_k dr_dL[k] (q @ dM)[k] = q . (dM @ dr_dL) row-wise
+        dr_dc = -(dr_dL @ M.T)
+        J[:, 5] = np.einsum("ij,ij->i", q, dr_dL @ pose[0].T)
+        if self.mode == "thesis":
+            J[:, 6] = dr_dc[:, 2]
+        else:
+            J[:, 6:9] = dr_dc
+        if self.mode == "free":
+            J[:, 9] = np.einsum("ij,ij->i", q, dr_dL @ pose[1].T)
+            J[:, 10] = np.einsum("ij,ij->i", q, dr_dL @ pose[2].T)
+        J *= sqrt_w[:, None]
+        return r, J
+
+    def bounds(self, scale):
+        lo = [1e-3 * scale] * 3 + [0.1, 0.1, -np.pi]
+        hi = [20 * scale] * 3 + [4.0, 4.0, 2 * np.pi]
+        n_c = {"thesis": 1, "z-axis": 3, "free": 3}[self.mode]
+        lo += [-np.inf] * n_c
+        hi += [np.inf] * n_c
+        if self.mode == "free":
+            lo += [-np.pi / 2, -np.pi / 2]
+            hi += [np.pi / 2, np.pi / 2]
+        return np.array(lo), np.array(hi)
+
+
+def _frame_from_axis(axis: np.ndarray) -> np.ndarray:
+    """A rotation whose third column is ``axis``."""
+    z = axis / np.linalg.norm(axis)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z], 1)
+
+
+def _initial_guess(model: _Model, X: np.ndarray, w: np.ndarray, centre_xy=None):
+    """Start from the points' extent in the frame of ``model.base`` (valve axis = its z)."""
+    local = X @ model.base
+    wn = w / w.sum()
+    mean = wn @ local
+    if centre_xy is not None:
+        mean[:2] = centre_xy
+    d = local - mean
+    cov = (d[:, :2] * wn[:, None]).T @ d[:, :2]
+    evals, evecs = np.linalg.eigh(cov)
+    major = evecs[:, 1]
+    theta = float(np.mod(np.arctan2(major[1], major[0]), np.pi))
+    proj = d[:, :2] @ evecs
+    a1 = max(np.abs(proj[:, 1]).max(), 1e-3)
+    a2 = max(np.abs(proj[:, 0]).max(), 1e-3)
+    zmin, zmax = local[:, 2].min(), local[:, 2].max()
+    height = max(zmax - zmin, 1e-3 * max(a1, a2))
+    # The leaflets hang below the equator of an hourglass: put the centre a little above.
+    z_top = zmax + 0.15 * height
+    a3 = 1.6 * height
+    centre_local = np.array([mean[0], mean[1], z_top])
+    centre = model.base @ centre_local
+    p = [1.1 * a1, 1.1 * a2, a3, 2.5, 1.0, theta]
+    if model.mode == "thesis":
+        p += [centre[2]]
+    else:
+        p += list(centre)
+    if model.mode == "free":
+        p += [0.0, 0.0]
+    return np.array(p, float)
+
+
+def _weighted_subsample(n: int, w: np.ndarray, k: int, rng) -> np.ndarray:
+    if n <= k:
+        return np.arange(n)
+    return np.sort(rng.choice(n, size=k, replace=False, p=w / w.sum()))
+
+
+def fit(points, weights=None, mode: str = "free", objective: str = "thesis", loss: str = "linear",
+        f_scale: float | None = None, atrial_direction=None, max_fit_points: int = 20000,
+        polish: bool = True, polish_max_nfev: int = 10, tolerances: dict | None = None, seed: int = 0,
+        initial: "Superquadric | None" = None, refine: str | None = None) -> tuple["Superquadric", FitReport]:
+    """Fit a superquadric to leaflet points (thesis C.3).
+
+    Parameters
+    ----------
+    points : (N, 3) array, mm
+    weights : (N,) array, optional
+        Quadrature weights (e.g. `Mesh.vertex_areas`), so dense regions do not dominate.
+    mode : "thesis" | "z-axis" | "free"
+        Pose: valve axis = input z through x0 = y0 = 0 (the thesis' registration by the
+        imaging set-up), input z with a free centre, or full rotation + centre
+        (multi-start from principal directions of the points and of their normals).
+    objective : "thesis" | "solina" | "radial"
+        ``sqrt(a1 a2) a3^(1/e1) (F^e1 - 1)`` (thesis Eq. 5, the hourglass objective),
+        Solina-Bajcsy ``sqrt(a1 a2 a3) (F^e1 - 1)``, or the radial distance
+        ``|x| (1 - F^(-e1/2))`` in mm.
+    loss : "linear" | "soft_l1" | "huber" | "cauchy" | "arctan"
+        Robust losses (scipy's) discount leftover chordae / papillary fragments; ``f_scale``
+        is the residual size where they take over (default: the median absolute residual
+        of a first linear fit).
+    atrial_direction : (3,) array, optional
+        A vector pointing towards the atrium. Without it the atrium is taken to be on the
+        side of the wider rim (the annulus is wider than the free edge).
+    max_fit_points : int
+        Area-weighted subsample size for the multi-start and the main fit.
+    polish, polish_max_nfev : bool, int
+        Finish with trust-region steps on all points (at most ``polish_max_nfev``
+        evaluations) when the main fit used a subsample.
+    tolerances : dict, optional
+        ``max_nfev``, ``ftol``, ``xtol`` of the trust-region-reflective solver; the
+        thesis' Table 3 values by default.
+    initial : Superquadric, optional
+        Start from this superquadric (skips the multi-start).
+    refine : None | "radial" | "solina"
+        Refit from the result with another objective. The thesis objective's size factor
+        pulls the superquadric inside the leaflets and puts the annulus close to the
+        hourglass' equator ridge, where the normal turns quickly; a radial-distance
+        refinement moves the band away from it, which the partition needs near the annulus
+        (measured on the phantom: labels 99.6% -> 100% correct, annulus 0.32 -> 0.006 mm).
+
+    Returns
+    -------
+    (Superquadric, FitReport)
+        The canonical superquadric (a1 >= a2, theta in [0, pi)) and the report.
+    """
+    from scipy.optimize import least_squares
+
+    from .errors import FitError
+
+    if refine is not None:
+        if refine not in OBJECTIVES:
+            raise InputError(f"unknown refinement objective {refine!r}; use one of {OBJECTIVES}.")
+        first, first_report = fit(points, weights, mode, objective, loss, f_scale, atrial_direction,
+                                  max_fit_points, polish, polish_max_nfev, tolerances, seed, initial)
+        sq, report = fit(points, weights, mode, refine, loss, f_scale, atrial_direction,
+                         max_fit_points, polish, polish_max_nfev, tolerances, seed, first)
+        report.starts = first_report.starts
+        report.objective_name = f"{objective}+{refine}"
+        return sq, report
+    if mode not in POSE_MODES:
+        raise InputError(f"unknown pose mode {mode!r}; use one of {POSE_MODES}.")
+    if objective not in OBJECTIVES:
+        raise InputError(f"unknown objective {objective!r}; use one of {OBJECTIVES}.")
+    X = np.asarray(points, float)
+    if X.ndim != 2 or X.shape[1] != 3:
+        raise InputError(f"points must be an (N, 3) array, got shape {X.shape}.")
+    if not np.isfinite(X).all():
+        raise InputError(f"{int((~np.isfinite(X).all(1)).sum())} point(s) have NaN or infinite "
+                         "coordinates; remove them before fitting.")
+    n_params = {"thesis": 7, "z-axis": 9, "free": 11}[mode]
+    if len(X) < 3 * n_params:
+        raise FitError(f"{len(X)} points are too few to fit the {n_params} parameters of the "
+                       f"'{mode}' mode; give at least {3 * n_params} points spread over the leaflets.")
+    w = np.ones(len(X)) if weights is None else np.asarray(weights, float)
+    if w.shape != (len(X),) or not np.isfinite(w).all() or (w < 0).any() or w.sum() <= 0:
+        raise InputError("weights must be one finite, non-negative value per point, not all zero.")
+    centred = X - (w / w.sum()) @ X
+    sv = np.linalg.svd(centred[:: max(1, len(X) // 50000)], compute_uv=False)
+    if sv[1] < 1e-9 * max(sv[0], 1e-300):
+        raise FitError("the points lie on a line; a superquadric needs a surface (check the input).")
+    if sv[2] < 1e-6 * sv[0]:
+        raise FitError("the points lie on a plane (flatness "
+                       f"{sv[2] / sv[0]:.1e}); a superquadric needs a curved leaflet surface — "
+                       "check that the input is the leaflets and not a flat cut.")
+    tol = dict(THESIS_TOLERANCES)
+    tol.update(tolerances or {})
+    rng = np.random.default_rng(seed)
+    scale = float(np.sqrt(sv[0] ** 2 / max(1, len(centred[:: max(1, len(X) // 50000)]))) * 2)
+    sub = _weighted_subsample(len(X), w, max_fit_points, rng)
+    Xs = X[sub]
+    # A weighted subsample already carries the weights: use unit weights within it.
+    ws = np.ones(len(sub)) if len(sub) < len(X) else w / w.mean()
+
+    def solve(model, p0, Xf, wf, max_nfev, loss_=loss, f_scale_=None, tight=True):
+        sqrt_w = np.sqrt(wf)
+        lo, hi = model.bounds(scale)
+        span = np.where(np.isfinite(hi - lo), hi - lo, 0.0)
+        p0 = np.clip(p0, lo + 1e-9 * span, hi - 1e-9 * span)
+        kwargs = {} if loss_ == "linear" else {"loss": loss_, "f_scale": f_scale_ or 1.0}
+        cache = {}
+
+        def jac(p):
+            # scipy asks for the residuals first at each new point; the Jacobian there
+            # reuses the same intermediate values by computing both in one pass.
+            key = p.tobytes()
+            if cache.get("key") != key:
+                cache["key"], (cache["r"], cache["J"]) = key, model.residuals(p, Xf, sqrt_w, jac=True)
+            return cache["J"]
+
+        ftol, xtol = (tol["ftol"], tol["xtol"]) if tight else (1e-10, 1e-10)
+        return least_squares(lambda p: model.residuals(p, Xf, sqrt_w), p0, jac=jac,
+                             bounds=(lo, hi), method="trf", x_scale="jac",
+                             ftol=ftol, xtol=xtol, gtol=1e-15, max_nfev=max_nfev, **kwargs)
+
+    # ---- starting poses
+    if initial is not None:
+        base = initial.tilt if mode == "free" else np.eye(3)
+        m0 = _Model(mode, objective, base)
+        p0 = [initial.a1, initial.a2, initial.a3, initial.e1, initial.e2, initial.theta]
+        p0 += [initial.z0] if mode == "thesis" else list(initial.center)
+        p0 += [0.0, 0.0] if mode == "free" else []
+        candidates = [(m0, np.array(p0))]
+    elif mode == "free":
+        axes = _candidate_axes(Xs, ws)
+        candidates = []
+        for ax in axes:
+            m0 = _Model(mode, objective, _frame_from_axis(ax))
+            candidates.append((m0, _initial_guess(m0, Xs, ws)))
+    else:
+        m0 = _Model(mode, objective)
+        candidates = [(m0, _initial_guess(m0, Xs, ws, centre_xy=(0.0, 0.0) if mode == "thesis" else None))]
+
+    # ---- multi-start on a small subsample, then refine the best on the full subsample
+    if len(candidates) > 1:
+        quick = _weighted_subsample(len(Xs), np.ones(len(Xs)), 1500, rng)
+        results = []
+        for model, p0 in candidates:
+            res = solve(model, p0, Xs[quick], ws[quick], 40, "linear", tight=False)
+            results.append((_rms_radial(model.superquadric(res.x), Xs[quick]), model, res.x))
+        results.sort(key=lambda t: t[0])
+        _, model, p = results[0]
+    else:
+        model, p = candidates[0]
+    final_on_subsample = not (polish and len(sub) < len(X))
+    res = solve(model, p, Xs, ws, tol["max_nfev"], "linear", tight=final_on_subsample and loss == "linear")
+    p = res.x
+    f_scale_used = f_scale
+    if loss != "linear":
+        # Without a given scale: the median residual of the plain fit, then once more that
+        # of the robust fit, so the scale settles near the inliers' own residuals.
+        rounds = [f_scale] if f_scale is not None else [None, None]
+        for given in rounds:
+            if given is None:
+                r0 = np.abs(model.residuals(p, Xs, np.ones(len(Xs))))
+                f_scale_used = float(np.median(r0)) or float(r0.mean()) or 1.0
+            else:
+                f_scale_used = float(given)
+            res = solve(model, p, Xs, ws, tol["max_nfev"], loss, f_scale_used, tight=final_on_subsample)
+            p = res.x
+    status, nfev = res.message, res.nfev
+    fun_full = None
+    if not final_on_subsample:
+        # The thesis objective is not smooth where the data meet the hourglass' equator
+        # ridge (|z/a3|^(2/e1) with 2/e1 < 1), so every solver converges only linearly on
+        # all points; the polish is capped and its status reported.
+        res = solve(model, p, X, w / w.mean(), polish_max_nfev, loss, f_scale_used)
+        p, status, nfev = res.x, res.message, res.nfev
+        fun_full = res.fun if loss == "linear" else None
+    sq = model.superquadric(p)
+    flipped = False
+    if mode == "free":
+        sq, flipped = _atrium_up(sq, X, atrial_direction)
+    sq = sq.canonical()
+    radial = _radial_distance(sq, X)
+    if loss == "linear":
+        if fun_full is None:
+            fun_full = model.residuals(p, X, np.sqrt(w / w.mean())) if len(sub) < len(X) else res.fun
+        objective_value = 0.5 * float(np.sum(fun_full ** 2))
+    else:
+        objective_value = float(res.cost)
+    report = FitReport(mode, objective, loss, objective_value,
+                       float(np.sqrt(np.average(radial ** 2, weights=w))),
+                       float(np.quantile(np.abs(radial), 0.95)), int(nfev), str(status),
+                       len(candidates), len(X), len(sub), flipped)
+    return sq, report
+
+
+def _candidate_axes(X, w):
+    """Principal directions of the points and of a crude normal field, both signs."""
+    wn = w / w.sum()
+    d = X - wn @ X
+    _, vecs = np.linalg.eigh((d * wn[:, None]).T @ d)
+    axes = [vecs[:, k] for k in range(3)]
+    # For a funnel the normals spread around the axis: the odd one out of their
+    # covariance's eigenvectors is the axis. Normals from local PCA of nearest neighbours.
+    try:
+        from scipy.spatial import cKDTree
+
+        k = min(12, len(X))
+        sample = X[:: max(1, len(X) // 2000)]
+        _, nbr = cKDTree(X).query(sample, k=k)
+        nb = X[nbr] - X[nbr].mean(axis=1, keepdims=True)
+        cov = np.einsum("nki,nkj->nij", nb, nb)
+        normals = np.linalg.eigh(cov)[1][:, :, 0]
+        _, nvecs = np.linalg.eigh(normals.T @ normals)
+        axes += [nvecs[:, k] for k in range(3)]
+    except Exception:  # noqa: BLE001 - normals are only a hint for extra starts
+        pass
+    out = []
+    for a in axes:
+        for s in (1.0, -1.0):
+            out.append(s * a)
+    return out
+
+
+def _radial_distance(sq: Superquadric, X: np.ndarray) -> np.ndarray:
+    L = sq.to_local(X)
+    f = sq.implicit_local(L)
+    return np.linalg.norm(L, axis=1) * (1.0 - f ** (-sq.e1 / 2))
+
+
+def _rms_radial(sq: Superquadric, X: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(_radial_distance(sq, X) ** 2)))
+
+
+def _atrium_up(sq: Superquadric, X: np.ndarray, atrial_direction=None):
+    """Turn the frame over (z -> -z, y -> -y: the same surface) so the atrium is +z."""
+    if atrial_direction is not None:
+        direction = np.asarray(atrial_direction, float)
+        flip = float(direction @ sq.axis) < 0
+    else:
+        L = sq.to_local(X)
+        radius = np.hypot(L[:, 0] / sq.a1, L[:, 1] / sq.a2)
+        # Annulus (wider rim) on top: radius grows with z over the leaflets.
+        zc = L[:, 2] - L[:, 2].mean()
+        flip = float(np.sum(zc * (radius - radius.mean()))) < 0
+    if not flip:
+        return sq, False
+    turned = sq.tilt @ np.diag([1.0, -1.0, -1.0])
+    return Superquadric(sq.a1, sq.a2, sq.a3, sq.e1, sq.e2, -sq.theta, sq.center, turned), True

@@ -1,0 +1,203 @@
+"""Valve measurements: annulus ring, leaflet areas, rims (mm, mm^2).
+
+Names follow the Metric / Value / Unit form of SlicerHeart's valve quantification tables.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import InputError
+
+#: Metric name -> unit, in report order.
+UNITS = {
+    "Annulus perimeter": "mm",
+    "Annulus area (3D)": "mm2",
+    "Annulus area (2D)": "mm2",
+    "AP distance": "mm",
+    "Commissural width": "mm",
+    "Annulus height": "mm",
+    "AHCWR": "%",
+    "Free edge length": "mm",
+    "Leaflet area": "mm2",
+    "Anterior leaflet area": "mm2",
+    "Posterior leaflet area": "mm2",
+    "Mean leaflet length": "mm",
+    "Mean thickness": "mm",
+    "Thickness SD": "mm",
+    "Min thickness": "mm",
+    "Max thickness": "mm",
+}
+
+
+def polyline_length(curve: np.ndarray, closed: bool = True) -> float:
+    c = np.asarray(curve, float)
+    seg = np.diff(np.vstack([c, c[:1]]) if closed else c, axis=0)
+    return float(np.linalg.norm(seg, axis=1).sum())
+
+
+def resample_closed(curve: np.ndarray, n: int) -> np.ndarray:
+    """``n`` points evenly spaced by arc length along a closed polyline."""
+    c = np.asarray(curve, float)
+    ring = np.vstack([c, c[:1]])
+    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(ring, axis=0), axis=1))]
+    t = np.linspace(0.0, s[-1], n, endpoint=False)
+    return np.stack([np.interp(t, s, ring[:, k]) for k in range(3)], 1)
+
+
+def best_fit_plane(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(centroid, unit normal) of the least-squares plane."""
+    p = np.asarray(points, float)
+    c = p.mean(axis=0)
+    _, _, vt = np.linalg.svd(p - c, full_matrices=False)
+    return c, vt[2]
+
+
+@dataclass
+class RingFrame:
+    """In-plane frame of an annulus ring: z its plane normal, x commissural, y antero-posterior."""
+
+    origin: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+
+    def local(self, points):
+        d = np.asarray(points, float) - self.origin
+        return np.stack([d @ self.x, d @ self.y, d @ self.z], 1)
+
+
+def ring_frame(ring: np.ndarray, frame: np.ndarray | None = None) -> RingFrame:
+    """Frame of a ring: from a valve frame (columns x, y, z) if given, else from the ring.
+
+    Without a valve frame the commissural axis is the ring's long in-plane principal axis
+    and the sign of y and z are arbitrary (only distances are taken from it).
+    """
+    c, n = best_fit_plane(ring)
+    if frame is not None:
+        frame = np.asarray(frame, float)
+        z = frame[:, 2] / np.linalg.norm(frame[:, 2])
+        x = frame[:, 0] - (frame[:, 0] @ z) * z
+        x /= np.linalg.norm(x)
+    else:
+        z = n
+        d = ring - c
+        d -= np.outer(d @ z, z)
+        _, vecs = np.linalg.eigh(d.T @ d)
+        x = vecs[:, 2]
+    y = np.cross(z, x)
+    return RingFrame(c, x, y, z)
+
+
+def _extent_through_centre(local_xy: np.ndarray, direction: int) -> float:
+    """Width of a closed planar curve along an axis line through the origin.
+
+    The curve is cut by the line (the other coordinate = 0); the width is the distance
+    between the outermost crossing on each side.
+    """
+    other = 1 - direction
+    a = local_xy
+    b = np.roll(local_xy, -1, axis=0)
+    crosses = np.sign(a[:, other]) != np.sign(b[:, other])
+    t = a[crosses, other] / (a[crosses, other] - b[crosses, other])
+    pos = a[crosses, direction] + t * (b[crosses, direction] - a[crosses, direction])
+    if len(pos) < 2:
+        return float(np.ptp(local_xy[:, direction]))
+    return float(pos.max() - pos.min())
+
+
+def minimal_surface_area(ring: np.ndarray, n_rings: int = 24, iterations: int = 400) -> float:
+    """Area of a soap film spanning a closed curve (a disc relaxed by area-minimising flow).
+
+    A polar disc mesh with the curve as its boundary is relaxed with cotangent-free
+    umbrella steps (the harmonic map, which is the minimal surface for a nearly planar
+    ring such as an annulus); exact for a planar ring.
+    """
+    from .superquadric import grid_faces
+
+    m = len(ring)
+    centre = ring.mean(axis=0)
+    s = np.linspace(0.0, 1.0, n_rings + 1)[1:]
+    disc = centre + s[:, None, None] * (ring[None] - centre)  # rings x m x 3, last = boundary
+    pts = np.vstack([centre[None], disc.reshape(-1, 3)])
+    for _ in range(iterations):
+        grid = pts[1:].reshape(n_rings, m, 3)
+        inner = np.vstack([pts[:1].repeat(m, 0)[None], grid[:-1]])
+        outer = grid[1:]
+        cur = grid[:-1]
+        left, right = np.roll(cur, 1, axis=1), np.roll(cur, -1, axis=1)
+        new = 0.25 * (inner[:-1] + outer + left + right) if n_rings > 1 else cur
+        pts[1:1 + (n_rings - 1) * m] = new.reshape(-1, 3)
+        pts[0] = grid[0].mean(axis=0)
+    faces = grid_faces(n_rings, m, periodic_columns=True) + 1
+    fan = np.stack([np.zeros(m, np.int64), 1 + (np.arange(m) + 1) % m, 1 + np.arange(m)], 1)
+    tris = np.vstack([faces, fan])
+    p = pts[tris]
+    return float(0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).sum())
+
+
+def ring_measurements(ring: np.ndarray, frame: np.ndarray | None = None, n: int = 720) -> dict:
+    """Annulus metrics from an ordered closed curve (mm, mm^2, % for AHCWR).
+
+    Parameters
+    ----------
+    ring : (K, 3) ordered closed polyline
+    frame : (3, 3), optional
+        Valve frame (columns x commissural, y antero-posterior, z valve axis).
+
+    Returns
+    -------
+    dict
+        perimeter, 2-D area on the best-fit plane, 3-D minimal-surface area, AP distance
+        and commissural width through the ring's centroid, annulus (saddle) height along the
+        plane normal, and AHCWR = height / commissural width.
+    """
+    ring = np.asarray(ring, float)
+    if ring.ndim != 2 or ring.shape[1] != 3 or len(ring) < 4:
+        raise InputError(f"an annulus ring must be an ordered (K >= 4, 3) curve, got shape {ring.shape}.")
+    if not np.isfinite(ring).all():
+        raise InputError("the annulus ring has NaN or infinite points.")
+    even = resample_closed(ring, n)
+    rf = ring_frame(even, frame)
+    # Height and area are taken about the ring's own best-fit plane.
+    c, normal = best_fit_plane(even)
+    heights = (even - c) @ normal
+    loc = rf.local(even)
+    u = np.cross(normal, rf.x)
+    planar = np.stack([(even - c) @ np.cross(u, normal), (even - c) @ u], 1)
+    area_2d = 0.5 * abs(np.sum(planar[:, 0] * np.roll(planar[:, 1], -1) - np.roll(planar[:, 0], -1) * planar[:, 1]))
+    cw = _extent_through_centre(loc[:, :2], 0)
+    ap = _extent_through_centre(loc[:, :2], 1)
+    height = float(np.ptp(heights))
+    return {
+        "Annulus perimeter": polyline_length(ring),
+        "Annulus area (2D)": float(area_2d),
+        "Annulus area (3D)": minimal_surface_area(resample_closed(ring, 180)),
+        "AP distance": ap,
+        "Commissural width": cw,
+        "Annulus height": height,
+        "AHCWR": 100.0 * height / cw if cw > 0 else float("nan"),
+    }
+
+
+def partition_measurements(part) -> dict:
+    """Measurements available from a partition: the annulus ring, the free edge, leaflet areas.
+
+    Leaflet areas are those of the atrial side, split into anterior (+y of the valve frame)
+    and posterior halves by the frame's y sign at each triangle's centroid.
+    """
+    closed = part.kind in ("valve", "open-valve", "single-sheet") and len(part.annulus) > 8
+    out = {}
+    if closed:
+        out.update(ring_measurements(part.annulus, frame=part.frame.rotation if part.frame else None))
+    out["Free edge length"] = polyline_length(part.free_edge, closed=closed)
+    atrial = part.atrial[0]
+    areas = atrial.face_areas()
+    out["Leaflet area"] = float(areas.sum())
+    if part.frame is not None:
+        y = part.frame.to_local(atrial.face_centroids())[:, 1]
+        out["Anterior leaflet area"] = float(areas[y > 0].sum())
+        out["Posterior leaflet area"] = float(areas[y <= 0].sum())
+    return out

@@ -1,0 +1,509 @@
+"""Atrial / ventricular partition of a leaflet surface, its rims, and the valve frame.
+
+Thesis C.4: each triangle is projected on the fitted superquadric; a triangle whose normal
+makes an acute angle with the superquadric's outward normal at the projected centroid is
+ventricular, an obtuse one atrial. The labels are cleaned on the triangle adjacency graph
+(uncertain near-perpendicular triangles take their neighbours' side, each side is kept as
+one connected region, islands are absorbed). Edges between the two sides (or the surface's
+own boundary loops) are the rims: the annulus (nearer the atrium, larger eta) and the free
+edge.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import sparse
+from scipy.sparse import csgraph
+
+from .errors import MeshError
+from .mesh import Mesh
+from .superquadric import Superquadric
+
+log = logging.getLogger(__name__)
+
+ATRIAL, VENTRICULAR, UNASSIGNED = 0, 1, 2
+
+#: Kinds of input the partition recognises.
+KINDS = ("valve", "open-valve", "leaflet", "single-sheet")
+
+
+@dataclass
+class ValveFrame:
+    """Anatomical frame: z valve axis (atrium up), x commissural, y towards the anterior leaflet."""
+
+    origin: np.ndarray
+    rotation: np.ndarray  # columns x, y, z in input coordinates
+    anterior_inferred: bool = True
+
+    def to_local(self, points):
+        return (np.asarray(points, float) - self.origin) @ self.rotation
+
+
+@dataclass
+class Partition:
+    """Result of `partition`.
+
+    Attributes
+    ----------
+    labels : (M,) int8, per input triangle: 0 atrial, 1 ventricular, 2 unassigned
+    kind : one of KINDS
+    annulus, free_edge : (K, 3) ordered curves in input coordinates (closed for a whole
+        valve, open arcs for one leaflet), increasing omega
+    annulus_eta_omega, free_edge_eta_omega : (K, 2) their (eta, omega) on the superquadric
+    atrial, ventricular : (Mesh, vertex_map) sub-meshes and their input vertex indices
+        (for a single sheet, both are the sheet)
+    report : dict of figures (genus, loops, folded fraction, label counts, ...)
+    """
+
+    labels: np.ndarray
+    kind: str
+    annulus: np.ndarray
+    free_edge: np.ndarray
+    annulus_eta_omega: np.ndarray
+    free_edge_eta_omega: np.ndarray
+    atrial: tuple
+    ventricular: tuple
+    frame: ValveFrame | None = None
+    report: dict = field(default_factory=dict)
+
+
+def _majority_fill(adj: sparse.csr_matrix, labels: np.ndarray, uncertain: np.ndarray, rounds: int = 50):
+    """Give uncertain triangles the majority side of their certain neighbours, repeatedly."""
+    labels = labels.copy()
+    todo = uncertain.copy()
+    for _ in range(rounds):
+        if not todo.any():
+            break
+        known = ~todo
+        votes_v = adj @ (known & (labels == VENTRICULAR)).astype(np.int32)
+        votes_a = adj @ (known & (labels == ATRIAL)).astype(np.int32)
+        decide = todo & ((votes_v + votes_a) > 0)
+        labels[decide & (votes_v > votes_a)] = VENTRICULAR
+        labels[decide & (votes_a > votes_v)] = ATRIAL
+        tie = decide & (votes_a == votes_v)
+        todo = todo & ~decide | tie
+        if not decide.any():
+            break
+    return labels, todo
+
+
+def _keep_one_region_per_side(adj, labels, areas, valid):
+    """Absorb every island: only the largest connected region of each side survives."""
+    labels = labels.copy()
+    for _ in range(10):
+        changed = False
+        for side, other in ((ATRIAL, VENTRICULAR), (VENTRICULAR, ATRIAL)):
+            sel = valid & (labels == side)
+            if not sel.any():
+                continue
+            idx = np.flatnonzero(sel)
+            sub = adj[idx][:, idx]
+            n_comp, comp = csgraph.connected_components(sub, directed=False)
+            if n_comp <= 1:
+                continue
+            comp_area = np.bincount(comp, weights=areas[idx])
+            keep = np.argmax(comp_area)
+            flip = idx[comp != keep]
+            labels[flip] = other
+            changed = True
+        if not changed:
+            break
+    return labels
+
+
+def _chain_edges(edges: np.ndarray) -> list[np.ndarray]:
+    """Chain undirected edges into vertex loops (or open paths)."""
+    if len(edges) == 0:
+        return []
+    nbrs: dict[int, list[int]] = {}
+    for a, b in edges:
+        nbrs.setdefault(int(a), []).append(int(b))
+        nbrs.setdefault(int(b), []).append(int(a))
+    used = set()
+    loops = []
+    # start open paths at their ends first
+    starts = [v for v, n in nbrs.items() if len(n) == 1] + list(nbrs)
+    for start in starts:
+        if all(tuple(sorted((start, n))) in used for n in nbrs[start]):
+            continue
+        path = [start]
+        cur, prev = start, None
+        while True:
+            nxt = None
+            for n in nbrs[cur]:
+                e = tuple(sorted((cur, n)))
+                if e not in used:
+                    nxt = n
+                    used.add(e)
+                    break
+            if nxt is None or nxt == start:
+                break
+            path.append(nxt)
+            prev, cur = cur, nxt
+        if len(path) > 1:
+            loops.append(np.asarray(path, np.int64))
+    return loops
+
+
+def _unwrap_order(omega: np.ndarray) -> np.ndarray:
+    """Sign (+1/-1) so that a loop runs with increasing omega."""
+    d = np.angle(np.exp(1j * np.diff(omega)))
+    return 1 if d.sum() >= 0 else -1
+
+
+def _orient_and_start(curve_idx, omega, closed):
+    """Order a loop by increasing omega, starting at the smallest omega."""
+    w = omega[curve_idx]
+    if _unwrap_order(w) < 0:
+        curve_idx = curve_idx[::-1]
+        w = w[::-1]
+    if closed:
+        k = int(np.argmin(w))
+        curve_idx = np.roll(curve_idx, -k)
+    return curve_idx
+
+
+def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_point=None,
+              fragment_area_fraction: float = 0.05, other_leaflets=None) -> Partition:
+    """Split a leaflet surface into its atrial and ventricular sides and find its rims.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The leaflets: one closed genus-1 surface (open valve), a surface cut open at the
+        annulus, one leaflet as a closed thin solid, or a single-sheet mid-surface. Pieces
+        smaller than ``fragment_area_fraction`` of the largest are left unassigned
+        (chordae / papillary fragments).
+    sq : Superquadric
+        The fitted superquadric (`superquadric.fit`).
+    rim_cos : float
+        Triangles whose normal is within ``acos(rim_cos)`` of perpendicular to the
+        superquadric normal are uncertain and take their neighbours' side.
+    anterior_point : (3,), optional
+        A point on or towards the anterior leaflet, for the valve frame's +y.
+    other_leaflets : (P, 3), optional
+        Points of the valve's other leaflets when ``mesh`` is one leaflet: its free edge
+        is the part of its rim nearer them (a closed valve's leaflets meet there).
+
+    Raises
+    ------
+    MeshError
+        For inputs that are none of the supported kinds, with the figures behind it.
+    """
+    mesh.validate()
+    m = mesh.n_faces
+    areas = mesh.face_areas()
+    comp = mesh.face_components()
+    comp_area = np.bincount(comp, weights=areas)
+    main_area = comp_area.max()
+    valid = comp_area[comp] >= fragment_area_fraction * main_area
+    report: dict = {"triangles": int(m), "pieces": int(len(comp_area)),
+                    "fragment_triangles": int((~valid).sum())}
+
+    pr = sq.project(mesh.face_centroids())
+    n_sq = sq.normal(pr.eta, pr.omega)
+    dots = np.einsum("ij,ij->i", mesh.face_normals(), n_sq)
+    valid_mesh, _ = mesh.submesh(valid)
+    closed = valid_mesh.is_closed()
+    loops = valid_mesh.boundary_loops()
+    chi = valid_mesh.euler_characteristic()
+    n_pieces = int(np.count_nonzero(comp_area >= fragment_area_fraction * main_area))
+    # omega coverage of the valid triangles
+    w_valid = pr.omega[valid]
+    hist = np.histogram(w_valid, bins=72, range=(-np.pi, np.pi), weights=areas[valid])[0]
+    coverage = float(np.mean(hist > 0.02 * hist.mean()))
+    frac_pos = float(np.sum(areas[valid][dots[valid] > 0]) / areas[valid].sum())
+    report.update({"closed": bool(closed), "euler_characteristic": int(chi),
+                   "boundary_loops": len(loops), "omega_coverage": coverage,
+                   "outward_facing_area_fraction": frac_pos, "valve_pieces": n_pieces})
+
+    # ---- single-sheet surface: almost all triangles face one way, open
+    if not closed and (frac_pos > 0.95 or frac_pos < 0.05):
+        return _single_sheet(mesh, sq, pr, valid, loops, valid_mesh, report, anterior_point, other_leaflets)
+
+    labels = np.full(m, UNASSIGNED, np.int8)
+    labels[valid & (dots > 0)] = VENTRICULAR
+    labels[valid & (dots <= 0)] = ATRIAL
+    adj = mesh.face_adjacency()
+    uncertain = valid & (np.abs(dots) < rim_cos)
+    labels, left = _majority_fill(adj, labels, uncertain)
+    labels = _keep_one_region_per_side(adj, labels, areas, valid)
+    labels[~valid] = UNASSIGNED
+
+    # Folded projections: triangles whose image in (eta, omega) is turned over relative to
+    # the majority of their side -- a surface that doubles back on itself in the domain.
+    folded = _folded_fraction(mesh, sq, labels)
+    report["folded_fraction"] = folded
+    report["label_counts"] = {name: int(np.count_nonzero(labels == v))
+                              for name, v in (("atrial", ATRIAL), ("ventricular", VENTRICULAR),
+                                              ("unassigned", UNASSIGNED))}
+
+    # ---- rims: A/V interface edges and boundary loops
+    f = mesh.faces
+    e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    owner = np.repeat(np.arange(m), 3)
+    key = e[:, 0] * np.int64(mesh.n_points) + e[:, 1]
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    pair = np.flatnonzero(ks[1:] == ks[:-1])
+    fa, fb = owner[order[pair]], owner[order[pair + 1]]
+    interface = (labels[fa] != labels[fb]) & (labels[fa] != UNASSIGNED) & (labels[fb] != UNASSIGNED)
+    rim_edges = e[order[pair[interface]]]
+    rim_loops = _chain_edges(rim_edges)
+    vertex_eta, vertex_omega = _vertex_parameters(mesh, sq)
+    report["rim_loops"] = len(rim_loops)
+
+    genus = (2 - chi) // 2 if closed and n_pieces == 1 else None
+    report["genus"] = genus
+    if closed and n_pieces == 1 and genus == 1 and len(rim_loops) == 2 and coverage > 0.9:
+        kind = "valve"
+        eta_mean = [vertex_eta[l].mean() for l in rim_loops]
+        ann_i = int(np.argmax(eta_mean))
+        ann = _orient_and_start(rim_loops[ann_i], vertex_omega, True)
+        fre = _orient_and_start(rim_loops[1 - ann_i], vertex_omega, True)
+    elif closed and n_pieces == 1 and genus == 0 and coverage < 0.9 and len(rim_loops) == 1:
+        kind = "leaflet"
+        ann, fre = _split_leaflet_rim(rim_loops[0], _axis_distance(sq, mesh.points), vertex_omega,
+                                      mesh.points, other_leaflets)
+    elif not closed and len(loops) >= 2:
+        kind = "open-valve"
+        ann, fre = _rims_of_open_surface(mesh, loops, rim_loops, valid_mesh, vertex_eta, vertex_omega)
+    else:
+        reason = _refusal(closed, genus, coverage, rim_loops, loops, folded, n_pieces)
+        raise MeshError(reason)
+
+    report["kind"] = kind
+    atrial = mesh.submesh(labels == ATRIAL)
+    ventricular = mesh.submesh(labels == VENTRICULAR)
+    if atrial[0].n_faces == 0 or ventricular[0].n_faces == 0:
+        raise MeshError("the partition found no " + ("atrial" if atrial[0].n_faces == 0 else "ventricular")
+                        + " side; check that the superquadric was fitted to this surface.")
+    closed_rims = kind in ("valve", "open-valve")
+    ann_pts = smooth_curve(mesh.points[ann] if ann.dtype.kind == "i" else ann, closed_rims)
+    fre_pts = smooth_curve(mesh.points[fre] if fre.dtype.kind == "i" else fre, closed_rims)
+    part = Partition(labels, kind, ann_pts, fre_pts,
+                     _eta_omega(sq, ann_pts), _eta_omega(sq, fre_pts), atrial, ventricular, None, report)
+    part.frame = valve_frame(sq, part, anterior_point)
+    report["anterior_inferred"] = part.frame.anterior_inferred
+    return part
+
+
+def smooth_curve(curve: np.ndarray, closed: bool, harmonics: int = 48, n: int | None = None) -> np.ndarray:
+    """Rim curve without the zig-zag of mesh edges: resampled evenly by arc length, then a
+    Fourier low-pass (closed loops, ``harmonics`` kept, i.e. features down to a
+    circumference / (2 harmonics)) or a short moving average (open arcs)."""
+    from .measures import resample_closed
+
+    curve = np.asarray(curve, float)
+    if closed:
+        n = n or max(4 * harmonics + 1, len(curve))
+        even = resample_closed(curve, n)
+        spec = np.fft.rfft(even, axis=0)
+        spec[harmonics + 1:] = 0
+        return np.fft.irfft(spec, n=n, axis=0)
+    if len(curve) < 5:
+        return curve
+    seg = np.linalg.norm(np.diff(curve, axis=0), axis=1)
+    s = np.r_[0.0, np.cumsum(seg)]
+    t = np.linspace(0.0, s[-1], max(len(curve), 50))
+    even = np.stack([np.interp(t, s, curve[:, k]) for k in range(3)], 1)
+    kernel = np.ones(5) / 5
+    padded = np.vstack([even[:1].repeat(2, 0), even, even[-1:].repeat(2, 0)])
+    out = np.stack([np.convolve(padded[:, k], kernel, mode="valid") for k in range(3)], 1)
+    out[0], out[-1] = even[0], even[-1]
+    return out
+
+
+def _vertex_parameters(mesh: Mesh, sq: Superquadric):
+    pr = sq.project(mesh.points)
+    return pr.eta, pr.omega
+
+
+def _axis_distance(sq: Superquadric, pts: np.ndarray) -> np.ndarray:
+    """Distance from the superquadric's axis, scaled by its cross-section (a1, a2)."""
+    local = sq.to_local(pts)
+    return np.hypot(local[:, 0] / sq.a1, local[:, 1] / sq.a2)
+
+
+def _eta_omega(sq: Superquadric, pts: np.ndarray) -> np.ndarray:
+    pr = sq.project(pts)
+    return np.stack([pr.eta, pr.omega], 1)
+
+
+def _folded_fraction(mesh: Mesh, sq: Superquadric, labels: np.ndarray) -> float:
+    eta, omega = _vertex_parameters(mesh, sq)
+    f = mesh.faces
+    e, w = eta[f], omega[f]
+    dw1 = np.angle(np.exp(1j * (w[:, 1] - w[:, 0])))
+    dw2 = np.angle(np.exp(1j * (w[:, 2] - w[:, 0])))
+    signed = (e[:, 1] - e[:, 0]) * dw2 - (e[:, 2] - e[:, 0]) * dw1
+    areas = mesh.face_areas()
+    folded_area = 0.0
+    total = 0.0
+    for side in (ATRIAL, VENTRICULAR):
+        sel = labels == side
+        if not sel.any():
+            continue
+        s = np.sign(signed[sel])
+        major = 1.0 if np.sum(areas[sel][s > 0]) >= np.sum(areas[sel][s < 0]) else -1.0
+        folded_area += float(np.sum(areas[sel][s == -major]))
+        total += float(areas[sel].sum())
+    return folded_area / total if total else 0.0
+
+
+def _split_leaflet_rim(loop, vertex_radius, vertex_omega, points=None, neighbours=None,
+                       commissure_margin: float = 0.08):
+    """Cut one leaflet's rim loop at its two omega extremes (the commissural edges)."""
+    w = np.unwrap(vertex_omega[loop])
+    i0, i1 = int(np.argmin(w)), int(np.argmax(w))
+    n = len(loop)
+    arc1 = loop[np.arange(i0, i0 + ((i1 - i0) % n) + 1) % n]
+    arc2 = loop[np.arange(i1, i1 + ((i0 - i1) % n) + 1) % n]
+    # The free edge is the arc nearer the other leaflets (a closed valve's leaflets meet at
+    # their free edges); alone, the annulus is the outer arc, farther from the valve axis.
+    if neighbours is not None and len(neighbours):
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(neighbours)
+        annulus_first = tree.query(points[arc1])[0].mean() >= tree.query(points[arc2])[0].mean()
+    else:
+        annulus_first = vertex_radius[arc1].mean() >= vertex_radius[arc2].mean()
+    if annulus_first:
+        ann, fre = arc1, arc2
+    else:
+        ann, fre = arc2, arc1
+    # Leave out the commissural edges: the parts of each arc within a few percent of the
+    # leaflet's omega extremes, where the rim runs from the annulus down to the free edge.
+    lo, hi = w.min(), w.max()
+    margin = commissure_margin * (hi - lo)
+    w_of = dict(zip(loop.tolist(), w.tolist()))
+
+    def trim(arc):
+        wa = np.array([w_of[v] for v in arc.tolist()])
+        keep = (wa > lo + margin) & (wa < hi - margin)
+        return arc[keep] if keep.sum() >= 2 else arc
+
+    return (_orient_and_start(trim(ann), vertex_omega, False),
+            _orient_and_start(trim(fre), vertex_omega, False))
+
+
+def _rims_of_open_surface(mesh, loops, rim_loops, valid_mesh, vertex_eta, vertex_omega):
+    """Annulus / free edge of a surface cut open at one or both rims.
+
+    Boundary loops of the cut stand in for the missing A/V interface: where both sides
+    end in their own loop at the same rim, the rim curve is their average on a common
+    omega grid.
+    """
+    # boundary loops are in valid_mesh's vertex numbering: map back through coordinates
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(mesh.points)
+    candidates = []
+    for l in loops:
+        _, idx = tree.query(valid_mesh.points[l])
+        candidates.append(("boundary", np.asarray(idx, np.int64)))
+    for l in rim_loops:
+        candidates.append(("interface", l))
+    eta_mean = np.array([vertex_eta[c].mean() for _, c in candidates])
+    split = 0.5 * (eta_mean.max() + eta_mean.min())
+    top = [c for (k, c), e in zip(candidates, eta_mean) if e >= split]
+    bottom = [c for (k, c), e in zip(candidates, eta_mean) if e < split]
+    if not top or not bottom:
+        raise MeshError(f"an open surface with {len(loops)} boundary loop(s) whose rims could not be "
+                        "told apart (all at the same height on the superquadric); give the closed "
+                        "leaflet surface instead.")
+    return _average_loops(mesh, top, vertex_omega), _average_loops(mesh, bottom, vertex_omega)
+
+
+def _average_loops(mesh, loops, vertex_omega, n: int = 360) -> np.ndarray:
+    grid = np.linspace(-np.pi, np.pi, n, endpoint=False)
+    curves = []
+    for l in loops:
+        w = vertex_omega[l]
+        order = np.argsort(w)
+        ws, ps = w[order], mesh.points[l][order]
+        ws_ext = np.r_[ws[-1] - 2 * np.pi, ws, ws[0] + 2 * np.pi]
+        ps_ext = np.vstack([ps[-1:], ps, ps[:1]])
+        curves.append(np.stack([np.interp(grid, ws_ext, ps_ext[:, k]) for k in range(3)], 1))
+    return np.mean(curves, axis=0)
+
+
+def _refusal(closed, genus, coverage, rim_loops, loops, folded, n_pieces) -> str:
+    figures = (f"(closed: {closed}, genus: {genus}, valve pieces: {n_pieces}, boundary loops: {len(loops)}, "
+               f"atrial/ventricular rim loops found: {len(rim_loops)}, omega coverage: {coverage:.0%}, "
+               f"folded projections: {folded:.1%})")
+    if closed and genus == 0 and coverage >= 0.9:
+        return ("this closed surface has no hole through it: it is not the ring of leaflets of an "
+                "open valve. It may be a closed (systolic) valve whose two leaflets were fused into one "
+                "surface at the coaptation line, or a blob/sphere " + figures + ". Give the leaflets as "
+                "separate segments (e.g. anterior and posterior) and analyse them over one shared superquadric.")
+    if n_pieces > 1:
+        return ("the surface is in several large pieces " + figures + "; give one valve surface, or the "
+                "leaflets as separate segments, each analysed on its own.")
+    return ("the surface is not one of the forms the partition handles (a closed genus-1 valve, a valve "
+            "cut open at its rims, one leaflet as a closed thin solid, or a single-sheet mid-surface) "
+            + figures + ". Check the segmentation for holes, handles or merged structures.")
+
+
+def _single_sheet(mesh, sq, pr, valid, loops, valid_mesh, report, anterior_point, other_leaflets=None):
+    from scipy.spatial import cKDTree
+
+    vertex_eta, vertex_omega = _vertex_parameters(mesh, sq)
+    tree = cKDTree(mesh.points)
+    mapped = [np.asarray(tree.query(valid_mesh.points[l])[1], np.int64) for l in loops]
+    if len(mapped) >= 2:
+        eta_mean = [vertex_eta[l].mean() for l in mapped]
+        order = np.argsort(eta_mean)[::-1]
+        ann = _orient_and_start(mapped[order[0]], vertex_omega, True)
+        fre = _orient_and_start(mapped[order[-1]], vertex_omega, True)
+        kind = "single-sheet"
+    elif len(mapped) == 1 and report["omega_coverage"] < 0.9:
+        ann, fre = _split_leaflet_rim(mapped[0], _axis_distance(sq, mesh.points), vertex_omega,
+                                      mesh.points, other_leaflets)
+        kind = "single-sheet"
+    else:
+        raise MeshError("a single-sheet surface needs an annulus and a free-edge boundary, but "
+                        f"{len(loops)} boundary loop(s) were found; check the surface.")
+    labels = np.where(valid, UNASSIGNED, UNASSIGNED).astype(np.int8)
+    report["kind"] = kind
+    report["single_sheet"] = True
+    sheet = mesh.submesh(valid)
+    ann_pts, fre_pts = mesh.points[ann], mesh.points[fre]
+    part = Partition(labels, kind, ann_pts, fre_pts, _eta_omega(sq, ann_pts), _eta_omega(sq, fre_pts),
+                     sheet, sheet, None, report)
+    part.frame = valve_frame(sq, part, anterior_point)
+    return part
+
+
+def valve_frame(sq: Superquadric, part: Partition, anterior_point=None) -> ValveFrame:
+    """z = superquadric axis (atrium up), x = its a1 axis (commissures), y anterior.
+
+    Anterior is +y of the frame: towards ``anterior_point`` if given, otherwise the half
+    whose leaflets are longer (the larger eta span between annulus and free edge), which
+    the frame records as inferred.
+    """
+    R = sq.rotation.copy()
+    origin = sq.center.copy()
+    inferred = anterior_point is None
+    if anterior_point is not None:
+        flip = float((np.asarray(anterior_point, float) - origin) @ R[:, 1]) < 0
+    else:
+        ann = part.annulus_eta_omega
+        fre = part.free_edge_eta_omega
+        grid = np.linspace(-np.pi, np.pi, 73)[:-1]
+
+        def at(curve):
+            order = np.argsort(curve[:, 1])
+            w, e = curve[order, 1], curve[order, 0]
+            return np.interp(grid, np.r_[w[-1] - 2 * np.pi, w, w[0] + 2 * np.pi], np.r_[e[-1], e, e[0]])
+
+        span = at(ann) - at(fre)
+        pos = np.sin(grid) > 0
+        flip = span[~pos].mean() > span[pos].mean() if (pos.any() and (~pos).any()) else False
+    if flip:
+        R[:, 0] *= -1
+        R[:, 1] *= -1
+    return ValveFrame(origin, R, inferred)
