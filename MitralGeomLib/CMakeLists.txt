@@ -13,9 +13,12 @@ set(MODULE_PYTHON_SCRIPTS
   errors.py
   imaging.py
   measures.py
+  model.py
   mesh.py
   partition.py
   phantom.py
+  reconstruct.py
+  spectral.py
   superquadric.py
   )
 

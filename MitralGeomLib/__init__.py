@@ -9,6 +9,8 @@ from .errors import FitError, InputError, MeshError, MitralGeomError, StageError
 from .mesh import Mesh, clean_mesh, read_mesh, write_mesh
 from .phantom import Phantom, PhantomShape, PhantomTruth, make_phantom
 from .superquadric import Superquadric
+from .spectral import SpectralField
+from .model import Settings, ValveModel, analyze
 
 from pathlib import Path as _Path
 
@@ -25,5 +27,6 @@ def sample_data_path(name: str = "") -> _Path:
 __all__ = [
     "__version__", "MitralGeomError", "InputError", "MeshError", "FitError", "StageError",
     "Mesh", "read_mesh", "write_mesh", "clean_mesh",
-    "Superquadric", "make_phantom", "sample_data_path", "Phantom", "PhantomShape", "PhantomTruth",
+    "Superquadric", "SpectralField", "Settings", "ValveModel", "analyze",
+    "make_phantom", "sample_data_path", "Phantom", "PhantomShape", "PhantomTruth",
 ]

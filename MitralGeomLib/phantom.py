@@ -22,9 +22,10 @@ import numpy as np
 
 from .errors import InputError
 from .mesh import Mesh
+from .reconstruct import _cap_frame, band_solid
 from .superquadric import Superquadric, grid_faces
 
-ATRIAL, VENTRICULAR, RIM, FRAGMENT = 0, 1, 2, 3
+ATRIAL, VENTRICULAR, RIM, FRAGMENT = 0, 1, 2, 3  # RIM = the rounded caps
 
 
 @dataclass(frozen=True)
@@ -132,7 +133,7 @@ class PhantomTruth:
         omega = np.linspace(w0, w1, n, endpoint=not full)
         eta = self.eta_annulus(omega) if which == "annulus" else self.eta_free_edge(omega)
         direction = 1.0 if which == "annulus" else -1.0
-        centre, _, b = _cap_frame(self.superquadric, self, eta, omega, direction)
+        centre, _, b = _cap_frame(self.superquadric, self.medial_deviation, eta, omega, direction)
         return centre + 0.5 * self.thickness(eta, omega)[:, None] * b
 
     def measurements(self, n: int = 4000) -> dict:
@@ -147,17 +148,6 @@ class Phantom:
     mesh: Mesh
     labels: np.ndarray  # (M,) int8 truth label per triangle
     truth: PhantomTruth
-
-
-def _cap_frame(sq: Superquadric, truth: "PhantomTruth", eta, omega, direction):
-    """Centre (medial point), normal and outward tangent of the rim cap at (eta, omega)."""
-    n = sq.normal(eta, omega)
-    h = 1e-6
-    tangent = (sq.point(eta + h, omega) - sq.point(eta - h, omega)) / (2 * h)
-    tangent = tangent - np.einsum("ij,ij->i", tangent, n)[:, None] * n
-    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
-    centre = sq.point(eta, omega) + truth.medial_deviation(eta, omega)[:, None] * n
-    return centre, n, direction * tangent
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -225,53 +215,10 @@ def make_phantom(n_omega: int = 240, n_s: int = 40, n_cap: int = 8, *,
 
     truth = PhantomTruth(shape, sq, np.eye(3), np.zeros(3), omega_range,
                          np.empty(0), np.empty(0), np.empty(0, np.int8), noise_mm)
-    omega = np.linspace(omega_range[0], omega_range[1], n_omega, endpoint=not full)
-    eta_a, eta_f = truth.eta_annulus(omega), truth.eta_free_edge(omega)
-    s = np.linspace(0.0, 1.0, n_s)
-
-    rows_pts, rows_eta, rows_region = [], [], []
-
-    def side_row(sk, side):
-        eta = eta_f + sk * (eta_a - eta_f)
-        rows_pts.append(truth.surface_point(side, eta, omega))
-        rows_eta.append(eta)
-        rows_region.append(np.full(n_omega, VENTRICULAR if side == "ventricular" else ATRIAL))
-
-    def cap_rows(eta, direction, phis):
-        centre, n, b = _cap_frame(sq, truth, eta, omega, direction)
-        half = 0.5 * truth.thickness(eta, omega)[:, None]
-        for phi in phis:
-            rows_pts.append(centre + half * (-np.cos(phi) * n + np.sin(phi) * b))
-            rows_eta.append(eta)
-            rows_region.append(np.full(n_omega, RIM))
-
-    k = np.arange(1, n_cap)
-    for sk in s:                                   # ventricular side, free edge -> annulus
-        side_row(sk, "ventricular")
-    cap_rows(eta_a, +1.0, np.pi * (1 - k / n_cap))  # annulus cap, ventricular -> atrial
-    for sk in s[::-1]:                             # atrial side, annulus -> free edge
-        side_row(sk, "atrial")
-    cap_rows(eta_f, -1.0, np.pi * k / n_cap)       # free-edge cap, atrial -> ventricular
-
-    n_rows = len(rows_pts)
-    points = np.stack(rows_pts).reshape(-1, 3)
-    faces = grid_faces(n_rows, n_omega, periodic_columns=full, periodic_rows=True)
-    quad_rows = np.tile(np.repeat(np.arange(n_rows), n_omega if full else n_omega - 1), 2)
-    labels = np.full(len(faces), RIM, np.int8)
-    labels[quad_rows < n_s - 1] = VENTRICULAR
-    a0 = n_s + n_cap - 1
-    labels[(quad_rows >= a0) & (quad_rows < a0 + n_s - 1)] = ATRIAL
-    if not full:
-        end_faces = [_end_cap(n_rows, n_omega, col, n_s, n_cap) for col in (0, n_omega - 1)]
-        faces = np.concatenate([faces] + end_faces)
-        labels = np.concatenate([labels, np.full(sum(len(e) for e in end_faces), RIM, np.int8)])
-    v_eta = np.stack(rows_eta).ravel()
-    v_omega = np.tile(omega, n_rows)
-    v_region = np.stack(rows_region).ravel().astype(np.int8)
-
-    mesh = Mesh(points, faces)
-    if mesh.signed_volume() < 0:
-        mesh.faces = mesh.faces[:, ::-1].copy()
+    solid = band_solid(sq, truth.atrial_deviation, truth.ventricular_deviation, truth.eta_annulus,
+                       truth.eta_free_edge, omega_range, n_s=n_s, n_omega=n_omega, n_cap=n_cap)
+    mesh, labels = solid.mesh, solid.quad_region
+    v_eta, v_omega, v_region = solid.vertex_eta, solid.vertex_omega, solid.vertex_region
 
     if fragments:
         frag_meshes = [_fragment(sq, truth, rng, omega_range) for _ in range(fragments)]
@@ -310,34 +257,6 @@ def make_phantom(n_omega: int = 240, n_s: int = 40, n_cap: int = 8, *,
 
     truth = replace(truth, vertex_eta=v_eta, vertex_omega=v_omega, vertex_region=v_region)
     return Phantom(mesh, labels, truth)
-
-
-def _end_cap(n_rows: int, n_cols: int, col: int, n_s: int, n_cap: int) -> np.ndarray:
-    """Triangles closing one end of an open leaflet: a strip across its cross-section loop.
-
-    The loop is symmetric: position j pairs with (C - j) mod n_rows, C = 2 n_s + n_cap - 2
-    (the same s on the two sides, mirror angles on the caps); the strip joins the two
-    halves between the two cap tips, which pair with themselves.
-    """
-    c = 2 * n_s + n_cap - 2
-    tip_a = c // 2
-    tip_b = (tip_a + n_rows // 2) % n_rows
-    length = (tip_b - tip_a) % n_rows
-    one = (tip_a + np.arange(length + 1)) % n_rows
-    two = (c - one) % n_rows
-    vid = lambda r: r * n_cols + col  # noqa: E731
-    tris = []
-    for i in range(length):
-        a, b = vid(one[i]), vid(one[i + 1])
-        cc, d = vid(two[i]), vid(two[i + 1])
-        if one[i] == two[i]:
-            tris.append((a, b, d))
-        elif one[i + 1] == two[i + 1]:
-            tris.append((a, b, cc))
-        else:
-            tris.append((a, b, d))
-            tris.append((a, d, cc))
-    return np.asarray(tris, np.int64)
 
 
 def _fragment(sq, truth, rng, omega_range, radius=0.35, length=6.0, n_around=10, n_along=12) -> Mesh:

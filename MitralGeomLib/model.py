@@ -1,0 +1,493 @@
+"""The valve model and the one `analyze` entry point (fit -> partition -> fields -> medial).
+
+`analyze` is what the CLI and the Slicer module call. A `ValveModel` holds the superquadric,
+for each leaflet mesh its partition, the atrial and ventricular `SpectralField`s and the
+rim boundaries in the (eta, omega) domain, and evaluates surfaces (atrial, ventricular,
+medial with thickness) at any level of detail. `save`/`load` round-trip it exactly.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import tempfile
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+from ._version import __version__
+from .errors import InputError, MitralGeomError, StageError
+from .measures import UNITS, partition_measurements, polyline_length
+from .mesh import Mesh, clean_mesh
+from .partition import Partition, partition
+from .reconstruct import band_solid, counts_for_edge, side_surface
+from .spectral import (Boundary, SpectralField, SpectralSettings, deviation_samples, fit_field,
+                       leaflet_omega_range)
+from .superquadric import FitReport, Superquadric, fit
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Settings:
+    """Every knob of `analyze`, with its default. Saved with the results.
+
+    Superquadric: pose_mode ("free" | "z-axis" | "thesis"), objective (the thesis'
+    hourglass objective by default), refine (a radial-distance refinement that keeps the
+    leaflet band off the equator ridge; None for the thesis objective alone), loss
+    ("linear" or a robust loss for leftover chordae), atrial_direction / anterior_point
+    (3-vectors in input coordinates, optional), max_fit_points (subsample size).
+    Partition: rim_cos (uncertain-triangle threshold), rim_band_mm (samples this close to a
+    rim are left out of the fields).
+    Fields: K, L (mode orders in u = 2 eta and omega), lam (LASSO weight in mm), tol,
+    max_iter, debias; boundary_harmonics (Fourier terms of the rims in omega).
+    Surfaces: n_s x n_omega grid, or edge_mm (target edge length) when given.
+    single_sheet_thickness_mm: thickness given to a single-sheet (mid-surface) input.
+    """
+
+    pose_mode: str = "free"
+    objective: str = "thesis"
+    refine: str | None = "radial"
+    loss: str = "linear"
+    atrial_direction: list | None = None
+    anterior_point: list | None = None
+    max_fit_points: int = 20000
+    rim_cos: float = 0.35
+    rim_band_mm: float = 1.0
+    K: int = 16
+    L: int = 32
+    lam: float = 1e-4
+    tol: float = 1e-6
+    max_iter: int = 5000
+    debias: bool = True
+    boundary_harmonics: int = 12
+    n_s: int = 40
+    n_omega: int = 240
+    edge_mm: float | None = None
+    single_sheet_thickness_mm: float | None = None
+    seed: int = 0
+
+    def spectral(self) -> SpectralSettings:
+        return SpectralSettings(self.K, self.L, self.lam, self.tol, self.max_iter, self.debias)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Settings":
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise InputError(f"unknown setting(s) {sorted(unknown)}; known settings: {sorted(known)}.")
+        return cls(**d)
+
+
+@dataclass
+class LeafletModel:
+    """One analysed surface (the whole valve, or one leaflet)."""
+
+    name: str
+    kind: str
+    atrial: SpectralField
+    ventricular: SpectralField
+    annulus: Boundary
+    free_edge: Boundary
+    omega_range: tuple
+    annulus_curve: np.ndarray
+    free_edge_curve: np.ndarray
+    partition: Partition | None = None
+    measurements: dict = field(default_factory=dict)
+    attributes: dict = field(default_factory=dict)  # name -> SpectralField (scalar point data)
+
+    @property
+    def medial(self) -> SpectralField:
+        return 0.5 * (self.atrial + self.ventricular)
+
+
+def _level(field_: SpectralField, level) -> SpectralField:
+    """Level of detail: None (full), a fraction in (0, 1) of the power, or (K', L')."""
+    if level is None:
+        return field_
+    if isinstance(level, (tuple, list)):
+        return field_.lowpass(*level)
+    level = float(level)
+    if 0 < level <= 1:
+        return field_.keep_energy(level)
+    raise InputError(f"level must be None, an energy fraction in (0, 1], or (K, L); got {level!r}.")
+
+
+class ValveModel:
+    """Result of `analyze`; see DESIGN §4 for the attributes other code relies on."""
+
+    def __init__(self, settings: Settings, superquadric: Superquadric, fit_report: FitReport,
+                 leaflets: dict, stage_reports: dict | None = None):
+        self.settings = settings
+        self.superquadric = superquadric
+        self.fit_report = fit_report
+        self.leaflets = leaflets
+        self.stage_reports = stage_reports or {}
+
+    # --- the first (or only) leaflet stands for the valve in the single-mesh API
+    @property
+    def _main(self) -> LeafletModel:
+        return next(iter(self.leaflets.values()))
+
+    @property
+    def partition(self) -> Partition | None:
+        return self._main.partition
+
+    @property
+    def atrial(self) -> SpectralField:
+        return self._main.atrial
+
+    @property
+    def ventricular(self) -> SpectralField:
+        return self._main.ventricular
+
+    @property
+    def medial_field(self) -> SpectralField:
+        return self._main.medial
+
+    # ------------------------------------------------------------ surfaces
+    def _grid(self, leaf: LeafletModel):
+        s = self.settings
+        if s.edge_mm:
+            return counts_for_edge(self.superquadric, leaf.annulus, leaf.free_edge, leaf.omega_range, s.edge_mm)
+        return s.n_s, s.n_omega
+
+    def leaflet_surfaces(self, leaf: LeafletModel, level=None) -> dict:
+        sq = self.superquadric
+        n_s, n_omega = self._grid(leaf)
+        fa, fv = _level(leaf.atrial, level), _level(leaf.ventricular, level)
+        fm = 0.5 * (fa + fv)
+        out = {}
+        for name, f in (("atrial", fa), ("ventricular", fv), ("medial", fm)):
+            out[name] = side_surface(sq, f.evaluate, leaf.annulus, leaf.free_edge, leaf.omega_range, n_s, n_omega)
+        med = out["medial"]
+        e, w = med.point_data["eta"], med.point_data["omega"]
+        med.point_data["thickness"] = thickness(sq, fa, fv, e, w)
+        for side in ("atrial", "ventricular"):
+            m = out[side]
+            for aname, af in leaf.attributes.items():
+                m.point_data[aname] = _level(af, level).evaluate(m.point_data["eta"], m.point_data["omega"])
+        for aname, af in leaf.attributes.items():
+            med.point_data[aname] = _level(af, level).evaluate(e, w)
+        return out
+
+    def surfaces(self, level=None) -> dict:
+        """{"atrial", "ventricular", "medial"} meshes in input coordinates (all leaflets joined);
+        per-leaflet ones as "<leaflet>/<side>" when there are several. Medial point data
+        ``thickness`` (mm), ``eta``, ``omega``; each side its ``deviation`` (mm)."""
+        per = {name: self.leaflet_surfaces(leaf, level) for name, leaf in self.leaflets.items()}
+        if len(per) == 1:
+            return next(iter(per.values()))
+        out = {}
+        for side in ("atrial", "ventricular", "medial"):
+            out[side] = _join([per[n][side] for n in per])
+            for n in per:
+                out[f"{n}/{side}"] = per[n][side]
+        return out
+
+    def closed_solid(self, level=None) -> Mesh:
+        """Both sides stitched with rim caps into one closed solid (leaflets joined)."""
+        parts = []
+        for leaf in self.leaflets.values():
+            n_s, n_omega = self._grid(leaf)
+            fa, fv = _level(leaf.atrial, level), _level(leaf.ventricular, level)
+            parts.append(band_solid(self.superquadric, fa.evaluate, fv.evaluate, leaf.annulus, leaf.free_edge,
+                                    leaf.omega_range, n_s, n_omega).mesh)
+        return _join(parts)
+
+    # -------------------------------------------------------- measurements
+    def measurements(self) -> dict:
+        """Metric -> value (mm, mm^2, %), see `measures.UNITS`."""
+        out = {}
+        if len(self.leaflets) == 1:
+            out.update(self._main.measurements)
+        else:
+            for name, leaf in self.leaflets.items():
+                for k, v in leaf.measurements.items():
+                    out[f"{name} {k}"] = v
+        surf = self.surfaces()
+        t = surf["medial"].point_data["thickness"]
+        a = surf["medial"].vertex_areas()
+        out["Mean thickness"] = float(np.average(t, weights=a))
+        out["Thickness SD"] = float(np.sqrt(np.average((t - out["Mean thickness"]) ** 2, weights=a)))
+        out["Min thickness"] = float(t.min())
+        out["Max thickness"] = float(t.max())
+        out["Mean leaflet length"] = float(np.mean([_leaflet_length(self.superquadric, leaf) for leaf in self.leaflets.values()]))
+        return out
+
+    @staticmethod
+    def units(metric: str) -> str:
+        base = metric.split(" ", 1)[1] if metric.split(" ", 1)[0] in ("anterior", "posterior") else metric
+        return UNITS.get(base, UNITS.get(metric, ""))
+
+    # ------------------------------------------------------------- save/load
+    def _document(self) -> dict:
+        return {
+            "format": "MitralGeom valve model", "version": 1, "library_version": __version__,
+            "settings": self.settings.to_dict(),
+            "superquadric": self.superquadric.parameters(),
+            "fit_report": self.fit_report.as_dict(),
+            "stage_reports": _jsonable(self.stage_reports),
+            "leaflets": {n: {"kind": l.kind, "omega_range": list(l.omega_range),
+                             "annulus": l.annulus.to_dict(), "free_edge": l.free_edge.to_dict(),
+                             "measurements": l.measurements,
+                             "attributes": sorted(l.attributes),
+                             "atrial_report": l.atrial.report.as_dict() if l.atrial.report else None,
+                             "ventricular_report": l.ventricular.report.as_dict() if l.ventricular.report else None}
+                         for n, l in self.leaflets.items()},
+        }
+
+    def save(self, directory, overwrite: bool = False, extra=None) -> Path:
+        """Write model.json + fields.npz + surface meshes (.vtp) into ``directory``, atomically.
+
+        Everything is written to a temporary folder beside it and moved into place at the
+        end, so a failure leaves an existing result untouched. An existing result is only
+        replaced with ``overwrite=True``. ``extra(tmpdir)`` may add files (figures, report).
+        """
+        from .mesh import write_mesh
+
+        directory = Path(directory)
+        if directory.exists() and any(directory.iterdir()) and not overwrite:
+            raise InputError(f"{str(directory)!r} already holds files; choose another folder or pass overwrite=True "
+                             "(--overwrite on the command line).")
+        directory.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
+        try:
+            doc = self._document()
+            (tmp / "model.json").write_text(json.dumps(doc, indent=2))
+            arrays = {}
+            for n, l in self.leaflets.items():
+                arrays[f"{n}/atrial"] = l.atrial.coefficients
+                arrays[f"{n}/ventricular"] = l.ventricular.coefficients
+                arrays[f"{n}/annulus_curve"] = l.annulus_curve
+                arrays[f"{n}/free_edge_curve"] = l.free_edge_curve
+                for a, f in l.attributes.items():
+                    arrays[f"{n}/attribute/{a}"] = f.coefficients
+            np.savez(tmp / "fields.npz", **arrays)
+            for name, mesh in self.surfaces().items():
+                write_mesh(mesh, tmp / f"{name.replace('/', '_')}.vtp")
+            if extra is not None:
+                extra(tmp)
+            if directory.exists():
+                old = directory.with_name(f".{directory.name}.old{os.getpid()}")
+                os.replace(directory, old)
+                os.replace(tmp, directory)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.replace(tmp, directory)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return directory
+
+    @classmethod
+    def load(cls, directory) -> "ValveModel":
+        directory = Path(directory)
+        doc_path = directory / "model.json"
+        if not doc_path.is_file():
+            raise InputError(f"{str(directory)!r} holds no MitralGeom model (model.json missing).")
+        doc = json.loads(doc_path.read_text())
+        if doc.get("format") != "MitralGeom valve model":
+            raise InputError(f"{str(doc_path)!r} is not a MitralGeom model file.")
+        settings = Settings.from_dict(doc["settings"])
+        sq = Superquadric.from_parameters(doc["superquadric"])
+        rep = FitReport(**doc["fit_report"])
+        leaflets = {}
+        with np.load(directory / "fields.npz") as z:
+            for n, l in doc["leaflets"].items():
+                attrs = {a: SpectralField(z[f"{n}/attribute/{a}"]) for a in l["attributes"]}
+                leaflets[n] = LeafletModel(
+                    n, l["kind"], SpectralField(z[f"{n}/atrial"]), SpectralField(z[f"{n}/ventricular"]),
+                    Boundary.from_dict(l["annulus"]), Boundary.from_dict(l["free_edge"]), tuple(l["omega_range"]),
+                    z[f"{n}/annulus_curve"], z[f"{n}/free_edge_curve"], None, l["measurements"], attrs)
+        return cls(settings, sq, rep, leaflets, doc.get("stage_reports", {}))
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer, np.bool_)):
+        return obj.item()
+    return obj
+
+
+def _join(meshes) -> Mesh:
+    offset = 0
+    pts, faces = [], []
+    keys = set.intersection(*[set(m.point_data) for m in meshes]) if meshes else set()
+    pdata = {k: [] for k in keys}
+    for m in meshes:
+        pts.append(m.points)
+        faces.append(m.faces + offset)
+        offset += m.n_points
+        for k in keys:
+            pdata[k].append(m.point_data[k])
+    return Mesh(np.vstack(pts), np.vstack(faces), {k: np.concatenate(v) for k, v in pdata.items()})
+
+
+def thickness(sq: Superquadric, atrial: SpectralField, ventricular: SpectralField, eta, omega) -> np.ndarray:
+    """Full thickness (mm) at medial points: (f_v - f_a) cos(angle(superquadric normal, medial normal)).
+
+    The medial normal is taken from the medial surface r_m = p + f_m n by central
+    differences in (eta, omega).
+    """
+    eta = np.asarray(eta, float)
+    omega = np.asarray(omega, float)
+    fm = 0.5 * (atrial + ventricular)
+
+    def rm(e, w):
+        return sq.point(e, w) + fm.evaluate(e, w)[:, None] * sq.normal(e, w)
+
+    h = 1e-5
+    de = rm(eta + h, omega) - rm(eta - h, omega)
+    dw = rm(eta, omega + h) - rm(eta, omega - h)
+    nm = np.cross(de, dw)
+    nm /= np.linalg.norm(nm, axis=1, keepdims=True)
+    cos = np.abs(np.einsum("ij,ij->i", nm, sq.normal(eta, omega)))
+    return (ventricular.evaluate(eta, omega) - atrial.evaluate(eta, omega)) * cos
+
+
+def _leaflet_length(sq, leaf: LeafletModel, n_omega: int = 90, n_s: int = 60) -> float:
+    """Mean over omega of the atrial surface's arc length from annulus to free edge (mm)."""
+    lo, hi = leaf.omega_range
+    periodic = np.isclose(hi - lo, 2 * np.pi)
+    w = np.linspace(lo, hi, n_omega, endpoint=not periodic)
+    s = np.linspace(0, 1, n_s)
+    S, W = np.meshgrid(s, w, indexing="ij")
+    E = leaf.free_edge(W) + S * (leaf.annulus(W) - leaf.free_edge(W))
+    pts = sq.point(E, W) + leaf.atrial.evaluate(E, W)[..., None] * sq.normal(E, W)
+    return float(np.linalg.norm(np.diff(pts, axis=0), axis=-1).sum(axis=0).mean())
+
+
+# ================================================================= analyze
+STAGES = ("fit", "partition", "fields", "medial", "measurements")
+
+
+def _inject_failure_hook(stage: str):
+    """Tests set MITRALGEOM_FAIL_STAGE to check that a failing stage leaves nothing behind."""
+    if os.environ.get("MITRALGEOM_FAIL_STAGE") == stage:
+        raise StageError(f"stage '{stage}' failed (injected by MITRALGEOM_FAIL_STAGE for testing).")
+
+
+def analyze(mesh, settings: Settings | None = None, progress=None, point_data_attributes=()) -> ValveModel:
+    """Fit the whole model to a leaflet surface, or to several leaflet surfaces of one valve.
+
+    Parameters
+    ----------
+    mesh : Mesh, or dict {name: Mesh}
+        One surface (closed genus-1 valve, a valve cut open at the rims, a single-sheet
+        mid-surface) or several leaflets of one valve (e.g. {"anterior": m1, "posterior":
+        m2}) analysed over one shared superquadric.
+    settings : Settings
+    progress : callable(fraction, message), optional
+    point_data_attributes : names of scalar point-data arrays of the input to model as
+        fields too (vector arrays component-wise as "<name>_<i>").
+
+    Raises
+    ------
+    MitralGeomError
+        Bad input or a stage that cannot go on; the message names the stage and what to do.
+    """
+    s = settings or Settings()
+    report = progress or (lambda fraction, message="": None)
+    meshes = dict(mesh) if isinstance(mesh, dict) else {"valve": mesh}
+    if not meshes:
+        raise InputError("no leaflet mesh given.")
+    for name, m in meshes.items():
+        if not isinstance(m, Mesh):
+            raise InputError(f"leaflet {name!r} is a {type(m).__name__}, not a Mesh; read it with read_mesh().")
+        m.validate()
+    stage_reports: dict = {}
+
+    # ---- fit
+    report(0.02, "fitting the superquadric")
+    _inject_failure_hook("fit")
+    pts = np.vstack([m.points for m in meshes.values()])
+    w = np.concatenate([m.vertex_areas() for m in meshes.values()])
+    try:
+        sq, fit_rep = fit(pts, w, mode=s.pose_mode, objective=s.objective, loss=s.loss,
+                          atrial_direction=s.atrial_direction, max_fit_points=s.max_fit_points,
+                          seed=s.seed, refine=s.refine)
+    except MitralGeomError as exc:
+        raise type(exc)(f"superquadric fit: {exc}") from exc
+
+    # ---- partition
+    report(0.3, "partitioning atrial / ventricular sides")
+    _inject_failure_hook("partition")
+    parts = {}
+    for name, m in meshes.items():
+        others = [o.points for n2, o in meshes.items() if n2 != name]
+        try:
+            parts[name] = partition(m, sq, rim_cos=s.rim_cos, anterior_point=s.anterior_point,
+                                    other_leaflets=np.vstack(others) if others else None)
+        except MitralGeomError as exc:
+            raise type(exc)(f"partition of {name!r}: {exc}") from exc
+        stage_reports[f"partition/{name}"] = parts[name].report
+
+    # ---- fields
+    leaflets = {}
+    n = len(meshes)
+    for i, (name, m) in enumerate(meshes.items()):
+        report(0.35 + 0.45 * i / n, f"spectral fields of {name}")
+        _inject_failure_hook("fields")
+        part = parts[name]
+        rims = (part.annulus, part.free_edge)
+        single = part.kind == "single-sheet"
+        fields_ = {}
+        for side, (side_mesh, _) in (("atrial", part.atrial), ("ventricular", part.ventricular)):
+            if single and side == "ventricular":
+                break
+            smp = deviation_samples(side_mesh, sq, rims, s.rim_band_mm)
+            try:
+                fields_[side] = fit_field(smp.eta, smp.omega, smp.deviation, smp.weight, s.spectral())
+            except MitralGeomError as exc:
+                raise type(exc)(f"spectral fit of the {side} side of {name!r}: {exc}") from exc
+        if single:
+            sheet = fields_["atrial"]
+            half = 0.5 * (s.single_sheet_thickness_mm or 0.0)
+            offset = SpectralField.from_modes(s.K, s.L, {(0, 0): half})
+            fields_ = {"atrial": sheet - offset, "ventricular": sheet + offset}
+            stage_reports[f"fields/{name}"] = {
+                "single_sheet": True,
+                "thickness": ("set to %.3f mm from settings" % s.single_sheet_thickness_mm)
+                if s.single_sheet_thickness_mm else "absent (single-sheet input: zero thickness)"}
+        omega_all = np.concatenate([part.annulus_eta_omega[:, 1], part.free_edge_eta_omega[:, 1]])
+        omega_range = (-np.pi, np.pi) if part.kind in ("valve", "open-valve") or \
+            (single and len(part.annulus) > 8 and part.report.get("omega_coverage", 0) > 0.9) \
+            else leaflet_omega_range(omega_all)
+        ann = Boundary.fit(part.annulus_eta_omega[:, 0], part.annulus_eta_omega[:, 1], s.boundary_harmonics, omega_range)
+        fre = Boundary.fit(part.free_edge_eta_omega[:, 0], part.free_edge_eta_omega[:, 1], s.boundary_harmonics, omega_range)
+        attrs = {}
+        for aname in point_data_attributes:
+            if aname not in m.point_data:
+                raise InputError(f"point-data array {aname!r} is not on leaflet {name!r}; it has {sorted(m.point_data)}.")
+            vals = np.asarray(m.point_data[aname], float)
+            comps = [vals] if vals.ndim == 1 else [vals[:, j] for j in range(vals.shape[1])]
+            for j, comp in enumerate(comps):
+                key = aname if len(comps) == 1 else f"{aname}_{j}"
+                side_mesh, vmap = part.atrial
+                smp = deviation_samples(side_mesh, sq, rims, s.rim_band_mm, values=comp[vmap])
+                attrs[key] = fit_field(smp.eta, smp.omega, smp.deviation, smp.weight, s.spectral())
+        leaflets[name] = LeafletModel(name, part.kind, fields_["atrial"], fields_["ventricular"], ann, fre,
+                                      omega_range, part.annulus, part.free_edge, part, {}, attrs)
+
+    # ---- medial + measurements
+    report(0.85, "medial surface and thickness")
+    _inject_failure_hook("medial")
+    model = ValveModel(s, sq, fit_rep, leaflets, stage_reports)
+    report(0.92, "measurements")
+    _inject_failure_hook("measurements")
+    for name, leaf in leaflets.items():
+        leaf.measurements = partition_measurements(leaf.partition)
+    report(1.0, "done")
+    return model
