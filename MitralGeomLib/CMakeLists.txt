@@ -11,6 +11,7 @@ set(MODULE_PYTHON_SCRIPTS
   _version.py
   cli.py
   errors.py
+  export.py
   imaging.py
   measures.py
   model.py
@@ -18,6 +19,7 @@ set(MODULE_PYTHON_SCRIPTS
   partition.py
   phantom.py
   reconstruct.py
+  report.py
   spectral.py
   superquadric.py
   )

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 from ._version import __version__
-from .errors import MitralGeomError
+from .errors import InputError, MitralGeomError
 
 log = logging.getLogger("MitralGeomLib")
 
@@ -59,20 +59,75 @@ def cmd_phantom(args) -> int:
     return EXIT_OK
 
 
+def _run_analysis(meshes, out, settings, overwrite: bool, level=None) -> int:
+    from .model import analyze
+    from .report import write_report
+
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        raise InputError(f"{str(out)!r} already holds files; choose another folder or add --overwrite.")
+
+    progress = _progress_bar("analyze")
+    model = analyze(meshes, settings, progress=progress)
+    model.save(out, overwrite=overwrite, extra=lambda tmp: write_report(model, tmp))
+    meas = model.measurements()
+    print(f"wrote the valve model and report to {out}")
+    for k in ("Annulus perimeter", "Commissural width", "AP distance", "Annulus height", "Mean thickness"):
+        if k in meas:
+            print(f"  {k:<20} {meas[k]:8.3f} {model.units(k)}")
+    return EXIT_OK
+
+
+def _settings_from_args(args):
+    from .model import Settings
+
+    s = Settings()
+    for name in ("pose_mode", "K", "L", "lam", "loss", "edge_mm"):
+        v = getattr(args, name, None)
+        if v is not None:
+            setattr(s, name, v)
+    return s
+
+
+def cmd_analyze(args) -> int:
+    from .mesh import clean_mesh, read_mesh
+
+    meshes = {}
+    if args.mesh:
+        meshes["valve"] = clean_mesh(read_mesh(args.mesh))
+    for spec in args.leaflet or []:
+        if "=" not in spec:
+            raise InputError(f"--leaflet takes NAME=MESH, got {spec!r}.")
+        name, path = spec.split("=", 1)
+        meshes[name] = clean_mesh(read_mesh(path))
+    if not meshes:
+        raise InputError("give a leaflet mesh (MESH) or one or more --leaflet NAME=MESH.")
+    if "valve" in meshes and len(meshes) > 1:
+        raise InputError("give either one MESH or several --leaflet NAME=MESH, not both.")
+    return _run_analysis(meshes, Path(args.out), _settings_from_args(args), args.overwrite)
+
+
 def cmd_demo(args) -> int:
     from .mesh import write_mesh
     from .phantom import make_phantom
 
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     ph = make_phantom()
+    rc = _run_analysis({"valve": ph.mesh}, out, _settings_from_args(args), overwrite=True)
     mesh = ph.mesh.copy()
     mesh.cell_data["truth_label"] = ph.labels
-    write_mesh(mesh, out / "phantom.vtp")
-    (out / "phantom_truth.json").write_text(json.dumps(
-        {"superquadric": ph.truth.superquadric.parameters(),
-         "points": mesh.n_points, "triangles": mesh.n_faces}, indent=2))
-    print(f"wrote the phantom valve to {out / 'phantom.vtp'}")
+    write_mesh(mesh, out / "input_phantom.vtp")
+    return rc
+
+
+def cmd_export(args) -> int:
+    from .export import export_model
+    from .model import ValveModel
+
+    model = ValveModel.load(args.result)
+    out = Path(args.out) if args.out else Path(args.result) / f"export_{args.format}"
+    files = export_model(model, out, args.format, level=args.level)
+    for f in files:
+        print(f"wrote {f}")
     return EXIT_OK
 
 
@@ -91,13 +146,28 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
-    p = sub.add_parser("analyze", help="analyse a leaflet surface (or image) into a valve model")
-    p.add_argument("mesh", help="leaflet surface (.vtk .vtp .stl .ply .obj)")
+    def add_model_options(p):
+        p.add_argument("--pose-mode", dest="pose_mode", choices=["free", "z-axis", "thesis"],
+                       help="superquadric pose: free (default), z-axis, thesis")
+        p.add_argument("--loss", choices=["linear", "soft_l1", "huber", "cauchy", "arctan"],
+                       help="robust loss for leftover chordae / papillary fragments")
+        p.add_argument("-K", type=int, help="highest mode order in u = 2 eta (default 16)")
+        p.add_argument("-L", type=int, help="highest mode order in omega (default 32)")
+        p.add_argument("--lam", type=float, help="LASSO weight in mm (default 1e-4)")
+        p.add_argument("--edge-mm", dest="edge_mm", type=float, help="target edge length of output surfaces")
+
+    p = sub.add_parser("analyze", help="analyse a leaflet surface into a valve model")
+    p.add_argument("mesh", nargs="?", help="leaflet surface (.vtk .vtp .stl .ply .obj)")
+    p.add_argument("--leaflet", action="append", metavar="NAME=MESH",
+                   help="one leaflet of the valve (repeat; all share one superquadric)")
     p.add_argument("--out", required=True, help="result folder")
-    p.set_defaults(run=_not_yet("analyze"))
+    p.add_argument("--overwrite", action="store_true", help="replace an existing result")
+    add_model_options(p)
+    p.set_defaults(run=cmd_analyze)
 
     p = sub.add_parser("demo", help="run the whole analysis on the built-in phantom valve")
-    p.add_argument("--out", required=True, help="result folder")
+    p.add_argument("--out", required=True, help="result folder (replaced if it exists)")
+    add_model_options(p)
     p.set_defaults(run=cmd_demo)
 
     p = sub.add_parser("phantom", help="write the synthetic phantom valve as a mesh")
@@ -121,9 +191,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(run=_not_yet("average"))
 
     p = sub.add_parser("export", help="export an analysed valve for FE solvers or printing")
-    p.add_argument("result")
-    p.add_argument("--format", choices=["abaqus", "febio", "stl", "vtp"], required=True)
-    p.set_defaults(run=_not_yet("export"))
+    p.add_argument("result", help="result folder written by analyze")
+    p.add_argument("--format", choices=["abaqus", "febio", "stl", "vtp", "vtk", "ply", "obj"], required=True)
+    p.add_argument("--out", help="output folder (default RESULT/export_FORMAT)")
+    p.add_argument("--level", type=float, help="level of detail: energy fraction in (0, 1]")
+    p.set_defaults(run=cmd_export)
     return parser
 
 

@@ -441,7 +441,7 @@ def analyze(mesh, settings: Settings | None = None, progress=None, point_data_at
         report(0.35 + 0.45 * i / n, f"spectral fields of {name}")
         _inject_failure_hook("fields")
         part = parts[name]
-        rims = (part.annulus, part.free_edge)
+        rims = (part.annulus, part.free_edge) + ((part.rim_points,) if part.rim_points is not None else ())
         single = part.kind == "single-sheet"
         fields_ = {}
         for side, (side_mesh, _) in (("atrial", part.atrial), ("ventricular", part.ventricular)):

@@ -68,6 +68,7 @@ class Partition:
     ventricular: tuple
     frame: ValveFrame | None = None
     report: dict = field(default_factory=dict)
+    rim_points: np.ndarray | None = None  # every rim vertex (commissural edges included)
 
 
 def _majority_fill(adj: sparse.csr_matrix, labels: np.ndarray, uncertain: np.ndarray, rounds: int = 50):
@@ -288,6 +289,7 @@ def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_p
                      _eta_omega(sq, ann_pts), _eta_omega(sq, fre_pts), atrial, ventricular, None, report)
     part.frame = valve_frame(sq, part, anterior_point)
     report["anterior_inferred"] = part.frame.anterior_inferred
+    part.rim_points = mesh.points[np.unique(np.concatenate(rim_loops))] if rim_loops else None
     return part
 
 

@@ -469,11 +469,11 @@ class Boundary:
     """A rim in the parameter domain: eta = b(omega), a real Fourier series in omega.
 
     For a whole valve the series is periodic on [-pi, pi); for one leaflet it lives on the
-    leaflet's omega interval, mapped to [0, pi] and written as a cosine series there (which
-    has no periodicity constraint at the commissural edges).
+    leaflet's omega interval, mapped to [-1, 1] and written as a Chebyshev series there
+    (no periodicity constraint at the commissural edges).
     """
 
-    coefficients: np.ndarray  # periodic: [a0, a1, b1, a2, b2, ...]; interval: cosine [c0, c1, ...]
+    coefficients: np.ndarray  # periodic: [a0, a1, b1, a2, b2, ...]; interval: Chebyshev [c0, c1, ...]
     omega_range: tuple = (-np.pi, np.pi)
 
     @property
@@ -490,8 +490,8 @@ class Boundary:
             return np.stack(cols, -1)
         lo, hi = self.omega_range
         unwrapped = lo + np.mod(omega - lo, 2 * np.pi)  # the interval may straddle omega = pi
-        t = np.pi * np.clip(unwrapped - lo, 0.0, hi - lo) / (hi - lo)
-        return np.stack([np.cos(h * t) for h in range(m)], -1)
+        x = 2.0 * np.clip(unwrapped - lo, 0.0, hi - lo) / (hi - lo) - 1.0
+        return np.polynomial.chebyshev.chebvander(x, m - 1)
 
     def __call__(self, omega) -> np.ndarray:
         return self._basis(omega) @ self.coefficients

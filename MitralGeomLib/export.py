@@ -1,0 +1,116 @@
+"""Exports for finite-element solvers and printing.
+
+* Abaqus ``.inp``: the medial surface as S3 shell elements with ``*NODAL THICKNESS`` and
+  node sets ANNULUS and FREE_EDGE (the first and last rows of the medial grid);
+* FEBio ``.feb`` (format 4.0): the same shells with per-node shell thickness;
+* meshes (.vtp .vtk .stl .ply .obj) of every surface and the closed solid (STL for printing).
+
+Every file is written next to its destination and renamed into place.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from xml.etree import ElementTree as ET
+
+import numpy as np
+
+from .errors import InputError
+from .mesh import Mesh, write_mesh
+
+FORMATS = ("abaqus", "febio", "stl", "vtp", "vtk", "ply", "obj")
+
+
+def _atomic_write_text(path: Path, text: str) -> Path:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+    return path
+
+
+def _rim_node_sets(medial: Mesh):
+    """Node indices (0-based) of the annulus and free-edge rows of a medial grid mesh."""
+    loops = medial.boundary_loops()
+    if len(loops) == 2:
+        eta = medial.point_data.get("eta")
+        means = [eta[l].mean() for l in loops] if eta is not None else [0, 1]
+        ann = loops[int(np.argmax(means))]
+        free = loops[int(np.argmin(means))]
+        return np.sort(ann), np.sort(free)
+    # one leaflet: a single boundary loop; split by eta about its median
+    eta = medial.point_data["eta"]
+    b = np.unique(np.concatenate(loops)) if loops else np.arange(medial.n_points)
+    mid = np.median(eta[b])
+    return np.sort(b[eta[b] >= mid]), np.sort(b[eta[b] < mid])
+
+
+def write_abaqus(medial: Mesh, path, name: str = "MitralValve") -> Path:
+    """Abaqus input deck: S3 shells of the medial surface with nodal thickness (mm)."""
+    if "thickness" not in medial.point_data:
+        raise InputError("the medial mesh has no 'thickness' point data; export the medial surface of a model.")
+    path = Path(path)
+    t = np.asarray(medial.point_data["thickness"], float)
+    ann, free = _rim_node_sets(medial)
+    lines = ["*HEADING", f"{name}: medial surface, S3 shells, nodal thickness in mm (MitralGeom)",
+             f"*PART, NAME={name}", "*NODE"]
+    lines += [f"{i + 1}, {x:.9g}, {y:.9g}, {z:.9g}" for i, (x, y, z) in enumerate(medial.points)]
+    lines.append("*ELEMENT, TYPE=S3, ELSET=LEAFLETS")
+    lines += [f"{i + 1}, {a + 1}, {b + 1}, {c + 1}" for i, (a, b, c) in enumerate(medial.faces)]
+    for set_name, nodes in (("ANNULUS", ann), ("FREE_EDGE", free)):
+        lines.append(f"*NSET, NSET={set_name}")
+        ids = [str(n + 1) for n in nodes]
+        lines += [", ".join(ids[k:k + 16]) for k in range(0, len(ids), 16)]
+    lines.append("*NODAL THICKNESS")
+    lines += [f"{i + 1}, {v:.9g}" for i, v in enumerate(t)]
+    lines += ["*SHELL SECTION, ELSET=LEAFLETS, MATERIAL=LEAFLET, NODAL THICKNESS", "1.0, 5",
+              "*END PART", "*MATERIAL, NAME=LEAFLET", "*ELASTIC", "1.0, 0.45"]
+    return _atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def write_febio(medial: Mesh, path) -> Path:
+    """FEBio 4.0 model: tri3 shells of the medial surface with per-node shell thickness."""
+    if "thickness" not in medial.point_data:
+        raise InputError("the medial mesh has no 'thickness' point data; export the medial surface of a model.")
+    path = Path(path)
+    t = np.asarray(medial.point_data["thickness"], float)
+    root = ET.Element("febio_spec", version="4.0")
+    ET.SubElement(root, "Module", type="solid")
+    mat = ET.SubElement(ET.SubElement(root, "Material"), "material", id="1", name="leaflet", type="neo-Hookean")
+    ET.SubElement(mat, "E").text = "1.0"
+    ET.SubElement(mat, "v").text = "0.45"
+    mesh = ET.SubElement(root, "Mesh")
+    nodes = ET.SubElement(mesh, "Nodes", name="valve")
+    for i, p in enumerate(medial.points):
+        ET.SubElement(nodes, "node", id=str(i + 1)).text = ",".join(f"{v:.9g}" for v in p)
+    elems = ET.SubElement(mesh, "Elements", type="tri3", name="leaflets")
+    for i, f in enumerate(medial.faces):
+        ET.SubElement(elems, "elem", id=str(i + 1)).text = ",".join(str(v + 1) for v in f)
+    ann, free = _rim_node_sets(medial)
+    for set_name, ids in (("annulus", ann), ("free_edge", free)):
+        ET.SubElement(mesh, "NodeSet", name=set_name).text = ",".join(str(v + 1) for v in ids)
+    domains = ET.SubElement(root, "MeshDomains")
+    ET.SubElement(domains, "ShellDomain", name="leaflets", mat="leaflet")
+    mdata = ET.SubElement(root, "MeshData")
+    ed = ET.SubElement(mdata, "ElementData", type="shell thickness", elem_set="leaflets")
+    for i, f in enumerate(medial.faces):
+        ET.SubElement(ed, "e", lid=str(i + 1)).text = ",".join(f"{t[v]:.9g}" for v in f)
+    ET.indent(root)
+    return _atomic_write_text(path, ET.tostring(root, encoding="unicode", xml_declaration=True))
+
+
+def export_model(model, directory, fmt: str, level=None) -> list[Path]:
+    """Write a model's surfaces in one format into ``directory``; returns the files."""
+    if fmt not in FORMATS:
+        raise InputError(f"unknown export format {fmt!r}; use one of {', '.join(FORMATS)}.")
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    surfaces = model.surfaces(level)
+    medial = surfaces["medial"]
+    if fmt == "abaqus":
+        return [write_abaqus(medial, directory / "medial_shells.inp")]
+    if fmt == "febio":
+        return [write_febio(medial, directory / "medial_shells.feb")]
+    out = [write_mesh(m, directory / f"{name.replace('/', '_')}.{fmt}") for name, m in surfaces.items()]
+    out.append(write_mesh(model.closed_solid(level), directory / f"closed_solid.{fmt}"))
+    return out

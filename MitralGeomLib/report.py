@@ -1,0 +1,164 @@
+"""Figures and the one-page HTML report of an analysed valve (matplotlib, off-screen).
+
+matplotlib is optional for the library (Slicer shows the same things as nodes); it is
+imported here, when a report is asked for.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _field_map(ax, field_, leaf, title, cmap="RdBu_r", values=None):
+    lo, hi = leaf.omega_range
+    w = np.linspace(lo, hi, 361)
+    eta_min = float(min(leaf.free_edge(w).min(), leaf.annulus(w).min())) - 0.05
+    eta_max = float(max(leaf.free_edge(w).max(), leaf.annulus(w).max())) + 0.05
+    e = np.linspace(eta_min, eta_max, 181)
+    E, W = np.meshgrid(e, w, indexing="ij")
+    F = field_.evaluate(E, W) if values is None else values(E, W)
+    inside = (E <= leaf.annulus(W)) & (E >= leaf.free_edge(W))
+    F = np.where(inside, F, np.nan)
+    im = ax.pcolormesh(W, E, F, shading="auto", cmap=cmap)
+    ax.plot(w, leaf.annulus(w), "k-", lw=1, label="annulus")
+    ax.plot(w, leaf.free_edge(w), "k--", lw=1, label="free edge")
+    ax.set_xlabel("omega (rad)")
+    ax.set_ylabel("eta (rad)")
+    ax.set_title(title)
+    return im
+
+
+def figures(model, directory) -> list[Path]:
+    """Write the report's PNG figures; returns their paths."""
+    plt = _plt()
+    from .model import thickness
+
+    directory = Path(directory)
+    out = []
+    sq = model.superquadric
+    for name, leaf in model.leaflets.items():
+        tag = "" if len(model.leaflets) == 1 else f"{name}_"
+        # deviation maps
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
+        for ax, (side, f) in zip(axes, (("atrial", leaf.atrial), ("ventricular", leaf.ventricular))):
+            im = _field_map(ax, f, leaf, f"{side} deviation (mm)")
+            fig.colorbar(im, ax=ax)
+        axes[0].legend(loc="lower right", fontsize=8)
+        p = directory / f"{tag}deviation_maps.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        out.append(p)
+        # thickness map
+        fig, ax = plt.subplots(figsize=(6, 4), constrained_layout=True)
+        im = _field_map(ax, None, leaf, "thickness (mm)", cmap="viridis",
+                        values=lambda E, W: thickness(sq, leaf.atrial, leaf.ventricular, E.ravel(), W.ravel()).reshape(E.shape))
+        fig.colorbar(im, ax=ax)
+        p = directory / f"{tag}thickness_map.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        out.append(p)
+        # power spectra
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
+        for ax, (side, f) in zip(axes, (("atrial", leaf.atrial), ("ventricular", leaf.ventricular))):
+            k, l = f.mode_numbers()
+            im = ax.imshow(f.power_spectrum(-100), origin="lower", aspect="auto", cmap="magma",
+                           extent=[l[0] - 0.5, l[-1] + 0.5, k[0] - 0.5, k[-1] + 0.5], vmin=-100, vmax=0)
+            ax.set_xlabel("l (omega order)")
+            ax.set_ylabel("k (u = 2 eta order)")
+            nz = f.nonzeros()
+            ax.set_title(f"{side} power spectrum (dB), {nz} of {f.coefficients.size} nonzero")
+            fig.colorbar(im, ax=ax)
+        p = directory / f"{tag}power_spectrum.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        out.append(p)
+        # partition and fit overlay (when the partition is at hand)
+        part = leaf.partition
+        if part is not None:
+            fig = plt.figure(figsize=(11, 5), constrained_layout=True)
+            for i, (title, view) in enumerate((("partition (side view)", (10, -60)), ("partition (from the atrium)", (90, -90)))):
+                ax = fig.add_subplot(1, 2, i + 1, projection="3d")
+                for side_name, colour in (("atrial", "tab:red"), ("ventricular", "tab:blue")):
+                    m = part.atrial[0] if side_name == "atrial" else part.ventricular[0]
+                    local = sq.to_local(m.points[:: max(1, m.n_points // 4000)])
+                    ax.scatter(*local.T, s=0.5, c=colour, label=side_name)
+                for curve, style in ((part.annulus, "k-"), (part.free_edge, "k--")):
+                    c = sq.to_local(curve)
+                    ax.plot(*c.T, style, lw=1.5)
+                band = sq.surface((float(leaf.free_edge(np.linspace(-3, 3, 50)).min()),
+                                   float(leaf.annulus(np.linspace(-3, 3, 50)).max())), n_eta=12, n_omega=48)
+                bl = sq.to_local(band.points).reshape(12, 48, 3)
+                ax.plot_wireframe(bl[..., 0], bl[..., 1], bl[..., 2], color="0.6", lw=0.3)
+                ax.view_init(*view)
+                ax.set_title(title + ", superquadric wireframe")
+                ax.set_axis_off()
+            ax.legend(loc="upper right", markerscale=10)
+            p = directory / f"{tag}partition.png"
+            fig.savefig(p, dpi=110)
+            plt.close(fig)
+            out.append(p)
+    # thickness on the 3-D medial surface
+    med = model.surfaces()["medial"]
+    fig = plt.figure(figsize=(6, 5), constrained_layout=True)
+    ax = fig.add_subplot(projection="3d")
+    local = sq.to_local(med.points)
+    tri = ax.plot_trisurf(local[:, 0], local[:, 1], local[:, 2], triangles=med.faces, cmap="viridis",
+                          linewidth=0, antialiased=False)
+    tri.set_array(med.point_data["thickness"][med.faces].mean(axis=1))
+    fig.colorbar(tri, ax=ax, shrink=0.7, label="thickness (mm)")
+    ax.view_init(35, -60)
+    ax.set_title("medial surface, thickness")
+    p = directory / "thickness_3d.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    out.append(p)
+    return out
+
+
+def write_report(model, directory) -> list[Path]:
+    """report.json, the figures and report.html in ``directory``."""
+    directory = Path(directory)
+    pngs = figures(model, directory)
+    meas = model.measurements()
+    doc = {"measurements": {k: {"value": v, "unit": model.units(k)} for k, v in meas.items()},
+           "superquadric": model.superquadric.parameters(), "fit_report": model.fit_report.as_dict(),
+           "fields": {n: {s: (getattr(l, s).report.as_dict() if getattr(l, s).report else None)
+                          for s in ("atrial", "ventricular")} for n, l in model.leaflets.items()},
+           "stages": model.stage_reports}
+    from .model import _jsonable
+
+    (directory / "report.json").write_text(json.dumps(_jsonable(doc), indent=2))
+    rows = "\n".join(f"<tr><td>{html.escape(k)}</td><td>{v:.4g}</td><td>{html.escape(model.units(k))}</td></tr>"
+                     for k, v in meas.items())
+    sqp = model.superquadric.parameters()
+    sq_rows = "\n".join(f"<tr><td>{k}</td><td>{sqp[k]:.5g}</td></tr>" for k in ("a1", "a2", "a3", "e1", "e2", "theta", "x0", "y0", "z0"))
+    imgs = "\n".join(f'<figure><img src="{p.name}" alt="{p.stem}"><figcaption>{p.stem.replace("_", " ")}</figcaption></figure>' for p in pngs)
+    fit = model.fit_report
+    page = f"""<!DOCTYPE html>
+<html><head><meta charset="utf-8"><title>MitralGeom report</title>
+<style>body{{font-family:sans-serif;max-width:1200px;margin:auto}} table{{border-collapse:collapse}}
+td,th{{border:1px solid #ccc;padding:2px 8px}} figure{{display:inline-block;margin:6px}} img{{max-width:560px}}</style>
+</head><body>
+<h1>Mitral valve model</h1>
+<p>Superquadric fit ({html.escape(fit.objective_name)}, {html.escape(fit.mode)} pose): RMS radial distance
+{fit.rms_radial_mm:.3f} mm, 95th percentile {fit.p95_radial_mm:.3f} mm, {fit.n_points} points.</p>
+<div style="display:flex;gap:30px"><div><h2>Measurements</h2><table><tr><th>Metric</th><th>Value</th><th>Unit</th></tr>
+{rows}</table></div><div><h2>Superquadric</h2><table>{sq_rows}</table></div></div>
+<h2>Figures</h2>{imgs}
+</body></html>
+"""
+    (directory / "report.html").write_text(page)
+    return pngs + [directory / "report.json", directory / "report.html"]

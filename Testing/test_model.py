@@ -1,0 +1,186 @@
+import json
+import os
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+import MitralGeomLib as mg
+from MitralGeomLib.cli import main
+from MitralGeomLib.export import export_model
+from MitralGeomLib.model import Settings, ValveModel, analyze
+
+
+def truth_thickness_and_medial_error(model, ph, s_range=(0.05, 0.95)):
+    """RMS of (thickness - truth) and of the medial surface's distance to the truth medial."""
+    T = ph.truth.superquadric
+    med = model.surfaces()["medial"]
+    pr = T.project(med.points)
+
+    def rm(e, w):
+        return T.point(e, w) + ph.truth.medial_deviation(e, w)[:, None] * T.normal(e, w)
+
+    h = 1e-5
+    nm = np.cross(rm(pr.eta + h, pr.omega) - rm(pr.eta - h, pr.omega), rm(pr.eta, pr.omega + h) - rm(pr.eta, pr.omega - h))
+    nm /= np.linalg.norm(nm, axis=1, keepdims=True)
+    # truth full thickness measured on the medial normal
+    t_truth = ph.truth.thickness(pr.eta, pr.omega) * np.abs(np.einsum("ij,ij->i", nm, T.normal(pr.eta, pr.omega)))
+    n_s, n_w = model.settings.n_s, model.settings.n_omega
+    srow = np.repeat(np.linspace(0, 1, n_s), n_w)
+    inner = (srow > s_range[0]) & (srow < s_range[1])
+    t_err = (med.point_data["thickness"] - t_truth)[inner]
+    m_err = (pr.distance - ph.truth.medial_deviation(pr.eta, pr.omega))[inner]
+    return np.sqrt(np.mean(t_err ** 2)), np.sqrt(np.mean(m_err ** 2))
+
+
+@pytest.fixture(scope="module")
+def clean():
+    ph = mg.make_phantom()
+    return ph, analyze(ph.mesh)
+
+
+def test_thickness_and_medial_match_truth(clean):
+    ph, model = clean
+    t_rms, m_rms = truth_thickness_and_medial_error(model, ph)
+    assert t_rms < 0.03 and m_rms < 0.03
+    med = model.surfaces()["medial"]
+    assert {"thickness", "eta", "omega", "deviation"} <= set(med.point_data)
+    assert "deviation" in model.surfaces()["atrial"].point_data
+
+
+@pytest.mark.parametrize("options,limit", [({"transform": "random", "seed": 3}, 0.03),
+                                           ({"noise_mm": 0.05, "seed": 1}, 0.05)])
+def test_thickness_after_motion_and_with_noise(options, limit):
+    ph = mg.make_phantom(**options)
+    t_rms, m_rms = truth_thickness_and_medial_error(analyze(ph.mesh), ph)
+    assert t_rms < limit and m_rms < limit
+
+
+def test_two_leaflets_agree_with_the_whole(clean):
+    ph, whole = clean
+    a = mg.make_phantom(leaflet="anterior")
+    p = mg.make_phantom(leaflet="posterior")
+    two = analyze({"anterior": a.mesh, "posterior": p.mesh})
+    assert set(two.leaflets) == {"anterior", "posterior"}
+    assert all(l.kind == "leaflet" for l in two.leaflets.values())
+    from MitralGeomLib.model import thickness
+
+    wsq, wleaf = whole.superquadric, whole._main
+    for name in ("anterior", "posterior"):
+        m = two.surfaces()[f"{name}/medial"]
+        n_s, n_w = two.settings.n_s, two.settings.n_omega
+        srow = np.repeat(np.linspace(0, 1, n_s), n_w)
+        col = np.tile(np.arange(n_w), n_s)
+        inner = (srow > 0.1) & (srow < 0.9) & (col > 0.05 * n_w) & (col < 0.95 * n_w)
+        # distance to the whole valve's medial surface, through the whole model's own domain
+        pr = wsq.project(m.points[inner])
+        d = pr.distance - wleaf.medial.evaluate(pr.eta, pr.omega)
+        assert np.sqrt(np.mean(d ** 2)) < 0.02
+        dt = m.point_data["thickness"][inner] - thickness(wsq, wleaf.atrial, wleaf.ventricular, pr.eta, pr.omega)
+        assert np.sqrt(np.mean(dt ** 2)) < 0.02
+
+
+def test_single_sheet_gets_thickness_from_settings():
+    from MitralGeomLib.superquadric import grid_faces
+
+    t = mg.make_phantom().truth
+    om = np.linspace(-np.pi, np.pi, 240, endpoint=False)
+    S, W = np.meshgrid(np.linspace(0, 1, 40), om, indexing="ij")
+    E = t.eta_free_edge(W) + S * (t.eta_annulus(W) - t.eta_free_edge(W))
+    sheet = mg.Mesh(t.surface_point("medial", E.ravel(), W.ravel()), grid_faces(40, 240, periodic_columns=True))
+    model = analyze(sheet, Settings(single_sheet_thickness_mm=0.8))
+    th = model.surfaces()["medial"].point_data["thickness"]
+    assert 0.7 < np.median(th) <= 0.8
+    assert "0.800 mm" in model.stage_reports["fields/valve"]["thickness"]
+    bare = analyze(sheet)
+    assert np.allclose(bare.surfaces()["medial"].point_data["thickness"], 0, atol=1e-9)
+    assert "absent" in bare.stage_reports["fields/valve"]["thickness"]
+
+
+def test_point_data_attribute_is_modelled():
+    ph = mg.make_phantom()
+    mesh = ph.mesh.copy()
+    z = mesh.points[:, 2]
+    mesh.point_data["height"] = z  # a smooth attribute with a known value everywhere
+    model = analyze(mesh, point_data_attributes=["height"])
+    surf = model.surfaces()["atrial"]
+    err = surf.point_data["height"] - surf.points[:, 2]
+    n_s, n_w = model.settings.n_s, model.settings.n_omega
+    srow = np.repeat(np.linspace(0, 1, n_s), n_w)
+    assert np.sqrt(np.mean(err[(srow > 0.1) & (srow < 0.9)] ** 2)) < 0.05
+
+
+def test_save_load_round_trip_is_exact(clean, tmp_path):
+    _, model = clean
+    model.save(tmp_path / "r")
+    back = ValveModel.load(tmp_path / "r")
+    a, b = model.surfaces(), back.surfaces()
+    for k in a:
+        assert np.array_equal(a[k].points, b[k].points)
+        for name in a[k].point_data:
+            assert np.array_equal(a[k].point_data[name], b[k].point_data[name])
+    assert model.measurements() == back.measurements()
+    assert back.superquadric.parameters() == model.superquadric.parameters()
+    doc = json.loads((tmp_path / "r" / "model.json").read_text())
+    assert doc["library_version"] == mg.__version__ and doc["settings"]["K"] == 16
+    with pytest.raises(mg.InputError, match="already holds files"):
+        model.save(tmp_path / "r")
+    model.save(tmp_path / "r", overwrite=True)
+
+
+def test_exports_parse_back(clean, tmp_path):
+    _, model = clean
+    med = model.surfaces()["medial"]
+    inp = export_model(model, tmp_path, "abaqus")[0].read_text().splitlines()
+    sec = {}
+    cur = None
+    for line in inp:
+        if line.startswith("*"):
+            cur = line.split(",")[0].upper()
+            sec.setdefault(cur, [])
+        elif cur:
+            sec[cur].append(line)
+    assert len(sec["*NODE"]) == med.n_points
+    assert len(sec["*ELEMENT"]) == med.n_faces
+    thick = np.array([float(l.split(",")[1]) for l in sec["*NODAL THICKNESS"]])
+    assert np.allclose(thick, med.point_data["thickness"], rtol=1e-8)
+    assert any("NSET=ANNULUS" in l for l in inp) and any("NSET=FREE_EDGE" in l for l in inp)
+    feb = ET.parse(export_model(model, tmp_path, "febio")[0]).getroot()
+    assert feb.tag == "febio_spec"
+    assert len(feb.findall("./Mesh/Nodes/node")) == med.n_points
+    assert len(feb.findall("./Mesh/Elements/elem")) == med.n_faces
+    first = feb.find("./MeshData/ElementData/e").text.split(",")
+    f0 = med.faces[0]
+    assert np.allclose([float(v) for v in first], med.point_data["thickness"][f0], rtol=1e-8)
+    stl = export_model(model, tmp_path / "stl", "stl")
+    solid = mg.read_mesh([p for p in stl if p.name.startswith("closed_solid")][0])
+    assert solid.is_closed() and solid.euler_characteristic() == 0
+
+
+@pytest.mark.parametrize("stage", ["fit", "partition", "fields", "medial", "measurements"])
+def test_failure_at_any_stage_leaves_output_as_it_was(tmp_path, monkeypatch, capsys, stage):
+    ph = mg.make_phantom(n_omega=60, n_s=12)
+    src = tmp_path / "valve.vtp"
+    mg.write_mesh(ph.mesh, src)
+    out = tmp_path / "result"
+    out.mkdir()
+    (out / "keep.txt").write_text("earlier result")
+    monkeypatch.setenv("MITRALGEOM_FAIL_STAGE", stage)
+    assert main(["analyze", str(src), "--out", str(out), "--overwrite", "-K", "4", "-L", "8"]) == 2
+    assert f"stage '{stage}' failed" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["keep.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["result", "valve.vtp"]  # no temporary left
+
+
+def test_demo_writes_report_and_figures(tmp_path):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out)]) == 0
+    names = {p.name for p in out.iterdir()}
+    assert {"report.html", "report.json", "model.json", "fields.npz", "medial.vtp", "atrial.vtp",
+            "ventricular.vtp", "deviation_maps.png", "power_spectrum.png", "thickness_map.png",
+            "thickness_3d.png", "partition.png"} <= names
+    html = (out / "report.html").read_text()
+    assert "Annulus perimeter" in html and "thickness_3d.png" in html
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["measurements"]["Mean thickness"]["unit"] == "mm"
