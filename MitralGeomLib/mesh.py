@@ -133,13 +133,14 @@ class Mesh:
         counts : (E,) int64
         """
         e = np.sort(self.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-        uniq, counts = np.unique(e, axis=0, return_counts=True)
-        return uniq, counts
+        n = np.int64(max(self.n_points, 1))
+        keys, counts = np.unique(e[:, 0] * n + e[:, 1], return_counts=True)  # 1-D keys: fast
+        return np.stack([keys // n, keys % n], 1), counts
 
     def euler_characteristic(self) -> int:
         """V - E + F over the vertices that triangles use."""
         edges, _ = self.edges()
-        n_used = len(np.unique(self.faces))
+        n_used = int(np.count_nonzero(np.bincount(self.faces.ravel(), minlength=self.n_points)))
         return int(n_used - len(edges) + self.n_faces)
 
     def is_closed(self) -> bool:

@@ -236,8 +236,12 @@ def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_p
 
     # Folded projections: triangles whose image in (eta, omega) is turned over relative to
     # the majority of their side -- a surface that doubles back on itself in the domain.
-    folded = _folded_fraction(mesh, sq, labels)
-    report["folded_fraction"] = folded
+    # (eta, omega) of the vertices that are needed: those of the rims and of a sample of
+    # triangles for the folded fraction (projecting every vertex would double the cost).
+    rng = np.random.default_rng(0)
+    sample = np.flatnonzero(labels != UNASSIGNED)
+    if len(sample) > 50000:
+        sample = np.sort(rng.choice(sample, 50000, replace=False))
     report["label_counts"] = {name: int(np.count_nonzero(labels == v))
                               for name, v in (("atrial", ATRIAL), ("ventricular", VENTRICULAR),
                                               ("unassigned", UNASSIGNED))}
@@ -254,7 +258,11 @@ def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_p
     interface = (labels[fa] != labels[fb]) & (labels[fa] != UNASSIGNED) & (labels[fb] != UNASSIGNED)
     rim_edges = e[order[pair[interface]]]
     rim_loops = _chain_edges(rim_edges)
-    vertex_eta, vertex_omega = _vertex_parameters(mesh, sq)
+    needed = np.unique(np.concatenate([mesh.faces[sample].ravel()] + [l for l in rim_loops]
+))
+    vertex_eta, vertex_omega = _vertex_parameters(mesh, sq, needed)
+    folded = _folded_fraction(mesh, labels, vertex_eta, vertex_omega, sample)
+    report["folded_fraction"] = folded
     report["rim_loops"] = len(rim_loops)
 
     genus = (2 - chi) // 2 if closed and n_pieces == 1 else None
@@ -271,7 +279,7 @@ def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_p
                                       mesh.points, other_leaflets)
     elif not closed and len(loops) >= 2:
         kind = "open-valve"
-        ann, fre = _rims_of_open_surface(mesh, loops, rim_loops, valid_mesh, vertex_eta, vertex_omega)
+        ann, fre = _rims_of_open_surface(mesh, sq, loops, rim_loops, valid_mesh, vertex_eta, vertex_omega)
     else:
         reason = _refusal(closed, genus, coverage, rim_loops, loops, folded, n_pieces)
         raise MeshError(reason)
@@ -319,9 +327,17 @@ def smooth_curve(curve: np.ndarray, closed: bool, harmonics: int = 48, n: int | 
     return out
 
 
-def _vertex_parameters(mesh: Mesh, sq: Superquadric):
-    pr = sq.project(mesh.points)
-    return pr.eta, pr.omega
+def _vertex_parameters(mesh: Mesh, sq: Superquadric, which=None):
+    """(eta, omega) per vertex; with ``which``, only those vertices (NaN elsewhere)."""
+    if which is None:
+        pr = sq.project(mesh.points)
+        return pr.eta, pr.omega
+    eta = np.full(mesh.n_points, np.nan)
+    omega = np.full(mesh.n_points, np.nan)
+    if len(which):
+        pr = sq.project(mesh.points[which])
+        eta[which], omega[which] = pr.eta, pr.omega
+    return eta, omega
 
 
 def _axis_distance(sq: Superquadric, pts: np.ndarray) -> np.ndarray:
@@ -335,14 +351,16 @@ def _eta_omega(sq: Superquadric, pts: np.ndarray) -> np.ndarray:
     return np.stack([pr.eta, pr.omega], 1)
 
 
-def _folded_fraction(mesh: Mesh, sq: Superquadric, labels: np.ndarray) -> float:
-    eta, omega = _vertex_parameters(mesh, sq)
-    f = mesh.faces
+def _folded_fraction(mesh: Mesh, labels: np.ndarray, eta, omega, sample) -> float:
+    """Area fraction of (sampled) triangles whose image in (eta, omega) is turned over
+    relative to the majority of their side."""
+    f = mesh.faces[sample]
+    labels = labels[sample]
     e, w = eta[f], omega[f]
     dw1 = np.angle(np.exp(1j * (w[:, 1] - w[:, 0])))
     dw2 = np.angle(np.exp(1j * (w[:, 2] - w[:, 0])))
     signed = (e[:, 1] - e[:, 0]) * dw2 - (e[:, 2] - e[:, 0]) * dw1
-    areas = mesh.face_areas()
+    areas = mesh.face_areas()[sample]
     folded_area = 0.0
     total = 0.0
     for side in (ATRIAL, VENTRICULAR):
@@ -392,7 +410,7 @@ def _split_leaflet_rim(loop, vertex_radius, vertex_omega, points=None, neighbour
             _orient_and_start(trim(fre), vertex_omega, False))
 
 
-def _rims_of_open_surface(mesh, loops, rim_loops, valid_mesh, vertex_eta, vertex_omega):
+def _rims_of_open_surface(mesh, sq, loops, rim_loops, valid_mesh, vertex_eta, vertex_omega):
     """Annulus / free edge of a surface cut open at one or both rims.
 
     Boundary loops of the cut stand in for the missing A/V interface: where both sides
@@ -409,6 +427,12 @@ def _rims_of_open_surface(mesh, loops, rim_loops, valid_mesh, vertex_eta, vertex
         candidates.append(("boundary", np.asarray(idx, np.int64)))
     for l in rim_loops:
         candidates.append(("interface", l))
+    missing = np.unique(np.concatenate([c for _, c in candidates]))
+    missing = missing[np.isnan(vertex_eta[missing])]
+    if len(missing):  # boundary-loop vertices were not projected yet
+        vertex_eta, vertex_omega = vertex_eta.copy(), vertex_omega.copy()
+        pr = sq.project(mesh.points[missing])
+        vertex_eta[missing], vertex_omega[missing] = pr.eta, pr.omega
     eta_mean = np.array([vertex_eta[c].mean() for _, c in candidates])
     split = 0.5 * (eta_mean.max() + eta_mean.min())
     top = [c for (k, c), e in zip(candidates, eta_mean) if e >= split]
@@ -453,9 +477,9 @@ def _refusal(closed, genus, coverage, rim_loops, loops, folded, n_pieces) -> str
 def _single_sheet(mesh, sq, pr, valid, loops, valid_mesh, report, anterior_point, other_leaflets=None):
     from scipy.spatial import cKDTree
 
-    vertex_eta, vertex_omega = _vertex_parameters(mesh, sq)
     tree = cKDTree(mesh.points)
     mapped = [np.asarray(tree.query(valid_mesh.points[l])[1], np.int64) for l in loops]
+    vertex_eta, vertex_omega = _vertex_parameters(mesh, sq, np.unique(np.concatenate(mapped)) if mapped else [])
     if len(mapped) >= 2:
         eta_mean = [vertex_eta[l].mean() for l in mapped]
         order = np.argsort(eta_mean)[::-1]

@@ -85,8 +85,41 @@ def figures(model, directory) -> list[Path]:
         fig.savefig(p, dpi=110)
         plt.close(fig)
         out.append(p)
-        # partition and fit overlay (when the partition is at hand)
+        # samples, their reconstruction and its error (the thesis' Fig. 36-40)
         part = leaf.partition
+        if part is not None and part.kind != "single-sheet":
+            from .spectral import deviation_samples
+
+            fig, axes = plt.subplots(2, 3, figsize=(15, 7), constrained_layout=True)
+            rims = (part.annulus, part.free_edge) + ((part.rim_points,) if part.rim_points is not None else ())
+            for row, (side, f, (side_mesh, _)) in enumerate((("atrial", leaf.atrial, part.atrial),
+                                                            ("ventricular", leaf.ventricular, part.ventricular))):
+                smp = deviation_samples(side_mesh, sq, rims, model.settings.rim_band_mm)
+                step = max(1, len(smp.eta) // 20000)
+                e, w_, d = smp.eta[::step], smp.omega[::step], smp.deviation[::step]
+                fit_vals = f.evaluate(e, w_)
+                lim = (float(np.min(d)), float(np.max(d)))
+                for col, (vals, title, cmap, clim) in enumerate((
+                        (d, f"{side}: measured deviation (mm)", "RdBu_r", lim),
+                        (fit_vals, f"{side}: spectral model (mm)", "RdBu_r", lim),
+                        (fit_vals - d, f"{side}: model - measured (mm)", "PuOr", None))):
+                    ax = axes[row, col]
+                    sc = ax.scatter(w_, e, c=vals, s=1, cmap=cmap, vmin=clim[0] if clim else None,
+                                    vmax=clim[1] if clim else None)
+                    ww = np.linspace(*leaf.omega_range, 361)
+                    ax.plot(ww, leaf.annulus(ww), "k-", lw=0.8)
+                    ax.plot(ww, leaf.free_edge(ww), "k--", lw=0.8)
+                    ax.set_title(title)
+                    ax.set_xlabel("omega (rad)")
+                    ax.set_ylabel("eta (rad)")
+                    fig.colorbar(sc, ax=ax)
+                rms = float(np.sqrt(np.average((fit_vals - d) ** 2, weights=smp.weight[::step])))
+                axes[row, 2].set_title(f"{side}: model - measured (mm), RMS {rms:.4f}")
+            p = directory / f"{tag}reconstruction_error.png"
+            fig.savefig(p, dpi=100)
+            plt.close(fig)
+            out.append(p)
+        # partition and fit overlay (when the partition is at hand)
         if part is not None:
             fig = plt.figure(figsize=(11, 5), constrained_layout=True)
             for i, (title, view) in enumerate((("partition (side view)", (10, -60)), ("partition (from the atrium)", (90, -90)))):

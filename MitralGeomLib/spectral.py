@@ -376,7 +376,7 @@ def fista(op, settings: SpectralSettings, warm_start: np.ndarray | None = None, 
     return _hermitian(x), it, converged, Lmax
 
 
-def _debias(op, c, iters: int = 500, tol: float = 1e-14):
+def _debias(op, c, iters: int = 300, tol: float = 1e-10):
     """Least squares on the support of c by conjugate gradients on the normal equations."""
     support = np.abs(c) > 0
     if not support.any():
