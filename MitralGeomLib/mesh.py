@@ -184,11 +184,13 @@ class Mesh:
         data = np.ones(2 * len(a), dtype=np.int8)
         return sparse.csr_matrix((data, (np.r_[a, b], np.r_[b, a])), shape=(m, m))
 
-    def face_components(self) -> np.ndarray:
-        """(M,) component index of each triangle (edge-connected)."""
+    def face_components(self, adjacency: sparse.csr_matrix | None = None) -> np.ndarray:
+        """(M,) component index of each triangle (edge-connected); pass ``adjacency``
+        (`face_adjacency`) when it is at hand already."""
         if self.n_faces == 0:
             return np.zeros(0, dtype=np.int64)
-        _, labels = csgraph.connected_components(self.face_adjacency(), directed=False)
+        adj = self.face_adjacency() if adjacency is None else adjacency
+        _, labels = csgraph.connected_components(adj, directed=False)
         return labels.astype(np.int64)
 
     def split_components(self) -> list["Mesh"]:

@@ -197,7 +197,8 @@ def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_p
     mesh.validate()
     m = mesh.n_faces
     areas = mesh.face_areas()
-    comp = mesh.face_components()
+    adj = mesh.face_adjacency()
+    comp = mesh.face_components(adj)
     comp_area = np.bincount(comp, weights=areas)
     main_area = comp_area.max()
     valid = comp_area[comp] >= fragment_area_fraction * main_area
@@ -207,10 +208,12 @@ def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_p
     pr = sq.project(mesh.face_centroids())
     n_sq = sq.normal(pr.eta, pr.omega)
     dots = np.einsum("ij,ij->i", mesh.face_normals(), n_sq)
-    valid_mesh, _ = mesh.submesh(valid)
-    closed = valid_mesh.is_closed()
-    loops = valid_mesh.boundary_loops()
-    chi = valid_mesh.euler_characteristic()
+    valid_mesh = mesh if valid.all() else mesh.submesh(valid)[0]
+    edges, edge_use = valid_mesh.edges()
+    closed = bool(np.all(edge_use == 2))
+    loops = [] if closed else valid_mesh.boundary_loops()
+    used = int(np.count_nonzero(np.bincount(valid_mesh.faces.ravel(), minlength=valid_mesh.n_points)))
+    chi = used - len(edges) + valid_mesh.n_faces
     n_pieces = int(np.count_nonzero(comp_area >= fragment_area_fraction * main_area))
     # omega coverage of the valid triangles
     w_valid = pr.omega[valid]
@@ -228,7 +231,6 @@ def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_p
     labels = np.full(m, UNASSIGNED, np.int8)
     labels[valid & (dots > 0)] = VENTRICULAR
     labels[valid & (dots <= 0)] = ATRIAL
-    adj = mesh.face_adjacency()
     uncertain = valid & (np.abs(dots) < rim_cos)
     labels, left = _majority_fill(adj, labels, uncertain)
     labels = _keep_one_region_per_side(adj, labels, areas, valid)

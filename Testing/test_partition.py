@@ -197,3 +197,23 @@ def test_real_closed_valve_leaflets_partitioned_and_fused_refused(mvtool):
     fused = imaging.mask_surface(fused_mask).split_components()[0]
     with pytest.raises(mg.MeshError, match="genus"):
         partition(fused, sq)
+
+
+def test_surface_cut_open_at_the_annulus():
+    ph = mg.make_phantom()
+    eta_c = ph.truth.superquadric.parameters_of(ph.mesh.face_centroids())[0]
+    mid = 0.5 * (ph.truth.eta_annulus(0.0) + ph.truth.eta_free_edge(0.0))
+    annulus_cap = (ph.labels == 2) & (eta_c > mid)
+    cut, _ = ph.mesh.submesh(~annulus_cap)
+    assert len(cut.boundary_loops()) == 2
+    part = partition(cut, fitted(cut))
+    assert part.kind == "open-valve"
+    keep = ph.labels[~annulus_cap]
+    sel = keep <= 1
+    assert np.mean(part.labels[sel] == keep[sel]) >= 0.995
+    # the annulus stands between the two cut edges: the medial rim point, half a thickness
+    # inside the cap's tip
+    tip = cKDTree(ph.truth.rim_curve("annulus", 4000)).query(part.annulus)[0]
+    assert 0.3 < np.mean(tip) < 0.8
+    free = cKDTree(ph.truth.rim_curve("free_edge", 4000)).query(part.free_edge)[0]
+    assert free.mean() < 0.1
