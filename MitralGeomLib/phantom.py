@@ -121,6 +121,13 @@ class PhantomTruth:
         sq = self.superquadric
         return sq.point(eta, omega) + self.deviation(side, eta, omega)[..., None] * sq.normal(eta, omega)
 
+    def surface(self, side: str, n_s: int = 40, n_omega: int = 240) -> Mesh:
+        """The truth atrial / ventricular / medial surface alone, as an open grid mesh."""
+        from .reconstruct import side_surface
+
+        return side_surface(self.superquadric, lambda e, w: self.deviation(side, e, w), self.eta_annulus,
+                            self.eta_free_edge, self.omega_range, n_s, n_omega)
+
     def rim_curve(self, which: str, n: int = 2000) -> np.ndarray:
         """Closed (or, for one leaflet, open) rim curve at the tip of its rounded cap.
 

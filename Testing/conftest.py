@@ -19,3 +19,17 @@ def shared_data():
     if not SHARED_DATA.is_dir():
         pytest.skip(f"real valve data not found at {SHARED_DATA}")
     return SHARED_DATA
+
+
+def sphere_mesh(radius: float, resolution: int):
+    """A clean, outward-oriented VTK sphere as a Mesh (a genus-0 surface for tests)."""
+    import MitralGeomLib as mg
+    from MitralGeomLib.mesh import from_vtk
+    from vtkmodules.vtkFiltersSources import vtkSphereSource
+
+    src = vtkSphereSource()
+    src.SetRadius(radius)
+    src.SetThetaResolution(resolution)
+    src.SetPhiResolution(resolution)
+    src.Update()
+    return mg.clean_mesh(from_vtk(src.GetOutput()))

@@ -4,6 +4,8 @@ import pytest
 import MitralGeomLib as mg
 from MitralGeomLib.mesh import from_vtk, orient_consistently, to_vtk
 
+from conftest import sphere_mesh
+
 
 def small_mesh():
     ph = mg.make_phantom(n_omega=48, n_s=8, n_cap=4)
@@ -91,14 +93,7 @@ def test_orientation_of_inside_out_closed_surface_is_fixed():
 
 
 def test_normals_areas_and_topology_of_a_sphere():
-    from vtkmodules.vtkFiltersSources import vtkSphereSource
-
-    src = vtkSphereSource()
-    src.SetRadius(2.0)
-    src.SetThetaResolution(64)
-    src.SetPhiResolution(64)
-    src.Update()
-    s = mg.clean_mesh(from_vtk(src.GetOutput()))
+    s = sphere_mesh(2.0, 64)
     assert s.genus() == 0 and s.euler_characteristic() == 2
     assert abs(s.area() - 4 * np.pi * 4) / (4 * np.pi * 4) < 0.01
     assert np.isclose(s.vertex_areas().sum(), s.area())

@@ -82,13 +82,7 @@ def test_two_leaflets_agree_with_the_whole(clean):
 
 
 def test_single_sheet_gets_thickness_from_settings():
-    from MitralGeomLib.superquadric import grid_faces
-
-    t = mg.make_phantom().truth
-    om = np.linspace(-np.pi, np.pi, 240, endpoint=False)
-    S, W = np.meshgrid(np.linspace(0, 1, 40), om, indexing="ij")
-    E = t.eta_free_edge(W) + S * (t.eta_annulus(W) - t.eta_free_edge(W))
-    sheet = mg.Mesh(t.surface_point("medial", E.ravel(), W.ravel()), grid_faces(40, 240, periodic_columns=True))
+    sheet = mg.make_phantom().truth.surface("medial")
     model = analyze(sheet, Settings(single_sheet_thickness_mm=0.8))
     th = model.surfaces()["medial"].point_data["thickness"]
     assert 0.7 < np.median(th) <= 0.8

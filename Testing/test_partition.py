@@ -7,7 +7,9 @@ import MitralGeomLib as mg
 from MitralGeomLib import imaging
 from MitralGeomLib.measures import partition_measurements, ring_measurements
 from MitralGeomLib.partition import partition
-from MitralGeomLib.superquadric import fit, grid_faces
+from MitralGeomLib.superquadric import fit
+
+from conftest import sphere_mesh
 
 SAMPLES = mg.sample_data_path()
 
@@ -108,11 +110,7 @@ def test_leaflets_analysed_apart_over_one_superquadric():
 
 
 def test_single_sheet_is_passed_on_as_medial():
-    t = mg.make_phantom().truth
-    om = np.linspace(-np.pi, np.pi, 240, endpoint=False)
-    S, W = np.meshgrid(np.linspace(0, 1, 40), om, indexing="ij")
-    E = t.eta_free_edge(W) + S * (t.eta_annulus(W) - t.eta_free_edge(W))
-    sheet = mg.Mesh(t.surface_point("medial", E.ravel(), W.ravel()), grid_faces(40, 240, periodic_columns=True))
+    sheet = mg.make_phantom().truth.surface("medial")
     part = partition(sheet, fitted(sheet))
     assert part.kind == "single-sheet" and part.report["single_sheet"]
     assert part.atrial[0].n_faces == sheet.n_faces
@@ -120,16 +118,7 @@ def test_single_sheet_is_passed_on_as_medial():
 
 
 def test_sphere_is_refused_with_figures():
-    from vtkmodules.vtkFiltersSources import vtkSphereSource
-
-    from MitralGeomLib.mesh import from_vtk
-
-    src = vtkSphereSource()
-    src.SetRadius(10)
-    src.SetThetaResolution(40)
-    src.SetPhiResolution(40)
-    src.Update()
-    sphere = mg.clean_mesh(from_vtk(src.GetOutput()))
+    sphere = sphere_mesh(10.0, 40)
     with pytest.raises(mg.MeshError, match=r"no hole.*genus: 0.*separate segments"):
         partition(sphere, fitted(sphere))
 
