@@ -164,3 +164,36 @@ def test_deviation_samples_leave_out_the_rim_band(clean_model):
     banded = deviation_samples(side, model.superquadric, (part.annulus, part.free_edge), 1.0)
     assert banded.excluded_rim > 0 and len(banded.eta) == len(all_.eta) - banded.excluded_rim
     assert np.isclose(all_.weight.sum(), side.area())
+
+
+def test_feature_size_warm_start_and_edge_length(clean_model):
+    ph, model = clean_model
+    f = model.atrial
+    sq = model.superquadric
+    coarse = f.feature_size_mm(5.0, sq)
+    fine = f.feature_size_mm(0.5, sq)
+    k, l = coarse.mode_numbers()
+    kept = np.abs(coarse.coefficients) > 0
+    K5 = np.abs(k)[kept.any(axis=1)].max()
+    assert K5 < f.K and coarse.nonzeros() < fine.nonzeros() <= f.nonzeros()
+    # the largest kept omega order has a half-wavelength of at least 5 mm, on average over
+    # the band eta in [-1, -0.3] where the feature size is measured
+    L5 = np.abs(l)[kept.any(axis=0)].max()
+    w = np.linspace(-np.pi, np.pi, 361)
+    around = np.mean([np.linalg.norm(np.diff(sq.point(np.full(361, e), w), axis=0), axis=1).sum()
+                      for e in np.linspace(-1.0, -0.3, 16)])
+    assert around / (2 * L5) >= 5.0
+    # a warm start from a LASSO solution converges at once to the same coefficients
+    part = model.partition
+    smp = deviation_samples(part.atrial[0], sq, (part.annulus, part.free_edge), 1.0)
+    lasso = SpectralSettings(K=f.K, L=f.L, debias=False)
+    first = fit_field(smp.eta, smp.omega, smp.deviation, smp.weight, lasso)
+    again = fit_field(smp.eta, smp.omega, smp.deviation, smp.weight, lasso, warm_start=first)
+    assert again.report.iterations < first.report.iterations / 5
+    assert np.abs(again.coefficients - first.coefficients).max() < 1e-5
+    # surfaces by target edge length
+    m = mg.ValveModel(mg.Settings(edge_mm=0.5), sq, model.fit_report, model.leaflets)
+    med = m.surfaces()["medial"]
+    e = med.edges()[0]
+    lengths = np.linalg.norm(med.points[e[:, 0]] - med.points[e[:, 1]], axis=1)
+    assert 0.25 < np.median(lengths) < 0.75
