@@ -39,7 +39,9 @@ class Settings:
     hourglass objective by default), refine (a radial-distance refinement that keeps the
     leaflet band off the equator ridge; None for the thesis objective alone), loss
     ("linear" or a robust loss for leftover chordae), atrial_direction / anterior_point
-    (3-vectors in input coordinates, optional), max_fit_points (subsample size).
+    (3-vectors in input coordinates, optional), max_fit_points (subsample size),
+    polish_evaluations (trust-region evaluations on all points after the subsample fit; the
+    deviation fields absorb what is left, so a few are enough).
     Partition: rim_cos (uncertain-triangle threshold), rim_band_mm (samples this close to a
     rim are left out of the fields).
     Fields: K, L (mode orders in u = 2 eta and omega), lam (LASSO weight in mm), tol,
@@ -55,6 +57,7 @@ class Settings:
     atrial_direction: list | None = None
     anterior_point: list | None = None
     max_fit_points: int = 20000
+    polish_evaluations: int = 4
     rim_cos: float = 0.35
     rim_band_mm: float = 1.0
     K: int = SpectralSettings.K
@@ -417,6 +420,7 @@ def analyze(mesh, settings: Settings | None = None, progress=None, point_data_at
     try:
         sq, fit_rep = fit(pts, w, mode=s.pose_mode, objective=s.objective, loss=s.loss,
                           atrial_direction=s.atrial_direction, max_fit_points=s.max_fit_points,
+                          polish=s.polish_evaluations > 0, polish_max_nfev=max(1, s.polish_evaluations),
                           seed=s.seed, refine=s.refine)
     except MitralGeomError as exc:
         raise type(exc)(f"superquadric fit: {exc}") from exc

@@ -196,18 +196,23 @@ def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_p
     """
     mesh.validate()
     m = mesh.n_faces
-    areas = mesh.face_areas()
     adj = mesh.face_adjacency()
     comp = mesh.face_components(adj)
+    areas = mesh.face_areas()
     comp_area = np.bincount(comp, weights=areas)
     main_area = comp_area.max()
     valid = comp_area[comp] >= fragment_area_fraction * main_area
     report: dict = {"triangles": int(m), "pieces": int(len(comp_area)),
                     "fragment_triangles": int((~valid).sum())}
 
-    pr = sq.project(mesh.face_centroids())
+    # Only the superquadric normal at the foot is needed here: a looser tolerance (1e-6 of
+    # the size, ~20 nm) halves the projection's iterations.
+    pr = sq.project(mesh.face_centroids(), tol=1e-6)
     n_sq = sq.normal(pr.eta, pr.omega)
-    dots = np.einsum("ij,ij->i", mesh.face_normals(), n_sq)
+    cross = mesh._face_cross()
+    twice_area = np.linalg.norm(cross, axis=1)
+    face_normals = np.divide(cross, twice_area[:, None], out=np.zeros_like(cross), where=twice_area[:, None] > 0)
+    dots = np.einsum("ij,ij->i", face_normals, n_sq)
     valid_mesh = mesh if valid.all() else mesh.submesh(valid)[0]
     edges, edge_use = valid_mesh.edges()
     closed = bool(np.all(edge_use == 2))

@@ -683,8 +683,10 @@ def fit(points, weights=None, mode: str = "free", objective: str = "thesis", los
     if refine is not None:
         if refine not in OBJECTIVES:
             raise InputError(f"unknown refinement objective {refine!r}; use one of {OBJECTIVES}.")
+        # The first fit is only a start: no polish on all points, looser tolerances.
         first, first_report = fit(points, weights, mode, objective, loss, f_scale, atrial_direction,
-                                  max_fit_points, polish, polish_max_nfev, tolerances, seed, initial)
+                                  max_fit_points, False, polish_max_nfev,
+                                  {"max_nfev": 200, "ftol": 1e-10, "xtol": 1e-10}, seed, initial)
         sq, report = fit(points, weights, mode, refine, loss, f_scale, atrial_direction,
                          max_fit_points, polish, polish_max_nfev, tolerances, seed, first)
         report.starts = first_report.starts
@@ -775,7 +777,10 @@ def fit(points, weights=None, mode: str = "free", objective: str = "thesis", los
     else:
         model, p = candidates[0]
     final_on_subsample = not (polish and len(sub) < len(X))
-    res = solve(model, p, Xs, ws, tol["max_nfev"], "linear", tight=final_on_subsample and loss == "linear")
+    # On a subsample that the polish will finish, 200 evaluations at 1e-10 are plenty; the
+    # thesis' limits (1000 evaluations, 1e-15) apply to the final solve.
+    sub_nfev = tol["max_nfev"] if final_on_subsample else min(tol["max_nfev"], 200)
+    res = solve(model, p, Xs, ws, sub_nfev, "linear", tight=final_on_subsample and loss == "linear")
     p = res.x
     f_scale_used = f_scale
     if loss != "linear":
@@ -788,7 +793,7 @@ def fit(points, weights=None, mode: str = "free", objective: str = "thesis", los
                 f_scale_used = float(np.median(r0)) or float(r0.mean()) or 1.0
             else:
                 f_scale_used = float(given)
-            res = solve(model, p, Xs, ws, tol["max_nfev"], loss, f_scale_used, tight=final_on_subsample)
+            res = solve(model, p, Xs, ws, sub_nfev, loss, f_scale_used, tight=final_on_subsample)
             p = res.x
     status, nfev = res.message, res.nfev
     fun_full = None
