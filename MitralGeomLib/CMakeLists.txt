@@ -18,6 +18,7 @@ set(MODULE_PYTHON_SCRIPTS
   mesh.py
   partition.py
   phantom.py
+  population.py
   reconstruct.py
   report.py
   spectral.py

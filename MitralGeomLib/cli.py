@@ -1,7 +1,7 @@
 """Command line: ``mitralgeom <command> ...`` (also ``python -m MitralGeomLib``).
 
-Exit codes: 0 success, 2 bad input (the message says what to change), 1 anything else,
-including commands this version does not provide yet.
+Exit codes: 0 success, 2 bad input (the message says what to change; for ``batch``, some
+inputs failed), 1 anything else.
 """
 
 from __future__ import annotations
@@ -18,10 +18,6 @@ from .errors import InputError, MitralGeomError
 log = logging.getLogger("MitralGeomLib")
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
-
-
-class NotAvailable(Exception):
-    """A command this version does not provide yet."""
 
 
 def _progress_bar(desc: str):
@@ -88,11 +84,85 @@ def _settings_from_args(args):
     return s
 
 
+IMAGE_SUFFIXES = (".nrrd", ".nhdr", ".nii", ".nii.gz", ".mha", ".mhd", ".tif", ".tiff", ".dcm")
+
+
+def _is_image(path: str) -> bool:
+    p = Path(path)
+    return p.is_dir() or any(p.name.lower().endswith(sfx) for sfx in IMAGE_SUFFIXES)
+
+
+def _parse_triple(text, what):
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != 3:
+        raise InputError(f"{what} takes three comma-separated numbers in mm, e.g. 1.5,-2,30; got {text!r}.")
+    return vals
+
+
+def _surfaces_from_image(args) -> dict:
+    """{name: Mesh} from an image: one per --label of a label map, or the segmentation chain."""
+    from . import imaging
+
+    if args.image.lower().endswith(".seg.nrrd"):
+        lm = imaging.read_segmentation(args.image, args.segment or None)
+        progress = _progress_bar("surfaces")
+        out = {}
+        for i, (name, value) in enumerate(lm.labels.items()):
+            progress(i / len(lm.labels), name)
+            out[name] = imaging.label_surfaces(lm.image, {name: value})[name]
+        progress(1.0, "done")
+        return out
+    image = imaging.read_image(args.image, _parse_triple(args.spacing, "--spacing") if args.spacing else None)
+    if args.crop_mm:
+        lo_hi = _parse_triple(args.crop_mm[0], "--crop-mm"), _parse_triple(args.crop_mm[1], "--crop-mm")
+        image = imaging.crop(image, box_mm=lo_hi)
+    if args.label:
+        names = dict(zip(args.label, args.label_name or [])) if args.label_name else {}
+        table = {names.get(v, f"label_{v}"): v for v in args.label}
+        progress = _progress_bar("surfaces")
+        out = {}
+        for i, (name, value) in enumerate(table.items()):
+            progress(i / len(table), name)
+            out[name] = imaging.label_surfaces(image, {name: value})[name]
+        progress(1.0, "done")
+        return out
+    res = imaging.segment(image, args.lower, args.upper, args.auto, args.median, args.time_step,
+                          args.iterations, args.opening_mm, args.closing_mm,
+                          _parse_triple(args.seed, "--seed") if args.seed else None, args.fill_holes,
+                          args.smoothing, 0.1, args.target_triangles, progress=_progress_bar("segment"))
+    t = res.threshold
+    print(f"threshold ({t.method}): [{t.lower:g}, {t.upper:g}] of intensities [{t.intensity_range[0]:g}, "
+          f"{t.intensity_range[1]:g}]", file=sys.stderr)
+    return {"valve": res.mesh}
+
+
+def cmd_segment(args) -> int:
+    from .mesh import write_mesh
+
+    meshes = _surfaces_from_image(args)
+    out = Path(args.out)
+    if len(meshes) == 1:
+        paths = [write_mesh(next(iter(meshes.values())), out)]
+    else:
+        suffix = "".join(out.suffixes) or ".vtp"
+        stem = out.name[: -len(suffix)] if out.suffixes else out.name
+        paths = [write_mesh(m, out.with_name(f"{stem}_{name}{suffix}")) for name, m in meshes.items()]
+    for p, (name, m) in zip(paths, meshes.items()):
+        print(f"wrote {p} ({name}: {m.n_points} points, {m.n_faces} triangles)")
+    return EXIT_OK
+
+
 def cmd_analyze(args) -> int:
     from .mesh import clean_mesh, read_mesh
 
     meshes = {}
-    if args.mesh:
+    if args.mesh and _is_image(args.mesh):
+        args.image = args.mesh
+        meshes.update(_surfaces_from_image(args))
+    elif args.mesh:
         meshes["valve"] = clean_mesh(read_mesh(args.mesh))
     for spec in args.leaflet or []:
         if "=" not in spec:
@@ -131,10 +201,92 @@ def cmd_export(args) -> int:
     return EXIT_OK
 
 
-def _not_yet(name: str):
-    def run(args) -> int:
-        raise NotAvailable(f"'mitralgeom {name}' is not available in MitralGeom {__version__} yet.")
-    return run
+def cmd_average(args) -> int:
+    from .model import ValveModel
+    from .population import analyze_population, write_population_report
+
+    models = {Path(d).name: ValveModel.load(d) for d in args.results}
+    pop = analyze_population(models)
+    out = Path(args.out)
+
+    def extra(tmp):
+        write_population_report(pop, models, tmp)
+        (tmp / "population.json").write_text(json.dumps({
+            "valves": list(models), "explained_variance_ratio": pop.explained_variance_ratio.tolist(),
+            "standard_deviations": pop.standard_deviations.tolist(), "distances_sd": pop.distances}, indent=2))
+
+    pop.mean.save(out, overwrite=args.overwrite, extra=extra)
+    print(f"wrote the mean of {len(models)} valves to {out}; first mode explains "
+          f"{100 * pop.explained_variance_ratio[0]:.1f}% of the variance")
+    return EXIT_OK
+
+
+def _analyze_one(source: str, out_dir: str, settings_dict: dict) -> dict:
+    """One batch job (runs in a worker process): analyse a mesh and save its result."""
+    from .mesh import clean_mesh, read_mesh
+    from .model import Settings, analyze
+    from .report import write_report
+
+    out = Path(out_dir)
+    try:
+        model = analyze({"valve": clean_mesh(read_mesh(source))}, Settings.from_dict(settings_dict))
+        model.save(out, overwrite=True, extra=lambda tmp: write_report(model, tmp))
+        m = model.measurements()
+        return {"input": source, "status": "ok", "result": str(out), "error": "", **m}
+    except MitralGeomError as exc:
+        return {"input": source, "status": "failed", "result": "", "error": str(exc)}
+    except Exception as exc:  # noqa: BLE001 - one broken input must not stop the others
+        return {"input": source, "status": "failed", "result": "", "error": f"{type(exc).__name__}: {exc}"}
+
+
+def cmd_batch(args) -> int:
+    import csv
+
+    from .model import Settings
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    settings = _settings_from_args(args).to_dict() if hasattr(args, "K") else Settings().to_dict()
+    jobs, rows = [], []
+    for i, src in enumerate(args.inputs):
+        dest = out / f"{i:04d}_{Path(src).name.split('.')[0]}"
+        if (dest / "model.json").is_file():
+            rows.append({"input": src, "status": "skipped (done)", "result": str(dest), "error": ""})
+        else:
+            jobs.append((src, str(dest), settings))
+    progress = _progress_bar("batch")
+    done = 0
+    if args.scheduler:
+        from dask.distributed import Client, as_completed
+
+        with Client(args.scheduler) as client:
+            futures = [client.submit(_analyze_one, *j, pure=False) for j in jobs]
+            for fut in as_completed(futures):
+                rows.append(fut.result())
+                done += 1
+                progress(done / max(len(jobs), 1), Path(rows[-1]["input"]).name)
+    else:
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        with ProcessPoolExecutor(max_workers=max(1, args.workers)) as pool:
+            futures = [pool.submit(_analyze_one, *j) for j in jobs]
+            for fut in as_completed(futures):
+                rows.append(fut.result())
+                done += 1
+                progress(done / max(len(jobs), 1), Path(rows[-1]["input"]).name)
+    progress(1.0, "done")
+    rows.sort(key=lambda r: args.inputs.index(r["input"]))
+    keys = ["input", "status", "result", "error"] + sorted({k for r in rows for k in r} - {"input", "status", "result", "error"})
+    with open(out / "summary.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=keys)
+        w.writeheader()
+        for r in rows:
+            w.writerow(r)
+    failed = [r for r in rows if r["status"] == "failed"]
+    print(f"{len(rows) - len(failed)} of {len(rows)} inputs analysed; summary in {out / 'summary.csv'}")
+    for r in failed:
+        print(f"  failed: {r['input']}: {r['error']}", file=sys.stderr)
+    return EXIT_OK if not failed else EXIT_BAD_INPUT
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -156,8 +308,30 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--lam", type=float, help="LASSO weight in mm (default 1e-4)")
         p.add_argument("--edge-mm", dest="edge_mm", type=float, help="target edge length of output surfaces")
 
-    p = sub.add_parser("analyze", help="analyse a leaflet surface into a valve model")
-    p.add_argument("mesh", nargs="?", help="leaflet surface (.vtk .vtp .stl .ply .obj)")
+    def add_image_options(p):
+        g = p.add_argument_group("image input")
+        g.add_argument("--spacing", help="voxel spacing x,y,z in mm (TIFF stacks)")
+        g.add_argument("--crop-mm", dest="crop_mm", nargs=2, metavar=("X0,Y0,Z0", "X1,Y1,Z1"), help="crop box in mm")
+        g.add_argument("--label", type=int, action="append", help="label value of a label map (repeat)")
+        g.add_argument("--label-name", dest="label_name", action="append", help="name for each --label, in order")
+        g.add_argument("--segment", action="append", help="segment name of a .seg.nrrd (repeat; default all)")
+        g.add_argument("--lower", type=float, help="lower intensity of the threshold window")
+        g.add_argument("--upper", type=float, help="upper intensity of the threshold window")
+        g.add_argument("--auto", choices=["otsu", "multiotsu"], help="automatic threshold")
+        g.add_argument("--seed", help="x,y,z (mm) of a point on the valve: keep its connected piece")
+        g.add_argument("--median", type=int, default=1, help="median radius in voxels (default 1)")
+        g.add_argument("--time-step", dest="time_step", type=float, default=0.001,
+                       help="curvature-flow time step on the unit voxel grid (default 0.001, at most 0.125)")
+        g.add_argument("--iterations", type=int, default=10, help="curvature-flow iterations (default 10)")
+        g.add_argument("--opening-mm", dest="opening_mm", type=float, default=0.0, help="opening ball radius, mm")
+        g.add_argument("--closing-mm", dest="closing_mm", type=float, default=0.0, help="closing ball radius, mm")
+        g.add_argument("--fill-holes", dest="fill_holes", action="store_true")
+        g.add_argument("--smoothing", type=int, default=20, help="windowed-sinc smoothing iterations")
+        g.add_argument("--target-triangles", dest="target_triangles", type=int, help="decimate to about this many")
+
+    p = sub.add_parser("analyze", help="analyse a leaflet surface (or an image / label map) into a valve model")
+    p.add_argument("mesh", nargs="?", help="leaflet surface (.vtk .vtp .stl .ply .obj) or an image / label map")
+    add_image_options(p)
     p.add_argument("--leaflet", action="append", metavar="NAME=MESH",
                    help="one leaflet of the valve (repeat; all share one superquadric)")
     p.add_argument("--out", required=True, help="result folder")
@@ -181,14 +355,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(run=cmd_phantom)
 
     p = sub.add_parser("segment", help="volume or label map to leaflet surfaces")
-    p.add_argument("image")
-    p.add_argument("--out", required=True)
-    p.set_defaults(run=_not_yet("segment"))
+    p.add_argument("image", help="volume (NRRD, NIfTI, MHA, DICOM folder, TIFF stack) or .seg.nrrd")
+    p.add_argument("--out", required=True, help="mesh file; with several labels one file per label")
+    add_image_options(p)
+    p.set_defaults(run=cmd_segment)
 
     p = sub.add_parser("average", help="mean valve and modes of variation of analysed valves")
-    p.add_argument("results", nargs="+")
-    p.add_argument("--out", required=True)
-    p.set_defaults(run=_not_yet("average"))
+    p.add_argument("results", nargs="+", help="result folders written by analyze")
+    p.add_argument("--out", required=True, help="folder for the mean valve and the population report")
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(run=cmd_average)
+
+    p = sub.add_parser("batch", help="analyse many meshes in parallel, one result folder each")
+    p.add_argument("inputs", nargs="+", help="leaflet meshes")
+    p.add_argument("--out", required=True, help="folder for the results and summary.csv")
+    p.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
+    p.add_argument("--scheduler", help="address of a Dask distributed scheduler to run the jobs on")
+    add_model_options(p)
+    p.set_defaults(run=cmd_batch)
 
     p = sub.add_parser("export", help="export an analysed valve for FE solvers or printing")
     p.add_argument("result", help="result folder written by analyze")
@@ -209,9 +393,6 @@ def main(argv=None) -> int:
     except MitralGeomError as exc:
         print(f"mitralgeom {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except NotAvailable as exc:
-        print(f"mitralgeom {args.command}: {exc}", file=sys.stderr)
-        return EXIT_FAILURE
 
 
 if __name__ == "__main__":  # pragma: no cover

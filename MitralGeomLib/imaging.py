@@ -7,6 +7,7 @@ image's origin, spacing and direction cosines exactly as ITK does.
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -17,15 +18,29 @@ from .mesh import Mesh, clean_mesh, from_vtk
 log = logging.getLogger(__name__)
 
 
-def read_image(path):
-    """Read any volume SimpleITK reads (NRRD, NIfTI, MHA, ...; a folder = a DICOM series)."""
+#: Largest stable curvature-flow time step on a unit grid in 3-D (the 2^-n CFL bound).
+CFL_TIME_STEP_3D = 2.0 ** -3
+
+
+def read_image(path, spacing=None):
+    """Read any volume SimpleITK reads (NRRD, NIfTI, MHA, TIFF, ...; a folder = a DICOM
+    series, or a stack of 2-D TIFF/PNG slices in name order).
+
+    Parameters
+    ----------
+    spacing : (3,) mm, optional
+        Voxel spacing to set, for formats that do not store it (TIFF stacks).
+    """
     import SimpleITK as sitk
 
     path = Path(path)
     if not path.exists():
         raise InputError(f"image {str(path)!r} does not exist; check the path.")
     try:
-        if path.is_dir():
+        slices = sorted(p for p in path.iterdir() if p.suffix.lower() in (".tif", ".tiff", ".png")) if path.is_dir() else []
+        if slices:
+            image = sitk.ReadImage([str(p) for p in slices])
+        elif path.is_dir():
             files = sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(path))
             if not files:
                 raise InputError(f"no DICOM series found in folder {str(path)!r}.")
@@ -38,7 +53,248 @@ def read_image(path):
         raise InputError(f"could not read {str(path)!r} as an image: {str(exc).strip().splitlines()[-1]}") from exc
     if image.GetDimension() != 3:
         raise InputError(f"{str(path)!r} is a {image.GetDimension()}-D image; a 3-D volume is needed.")
+    if image.GetNumberOfComponentsPerPixel() != 1:
+        raise InputError(f"{str(path)!r} has {image.GetNumberOfComponentsPerPixel()} components per voxel; "
+                         "give a scalar (grey-level or label) volume.")
+    if spacing is not None:
+        spacing = tuple(float(v) for v in spacing)
+        if len(spacing) != 3 or min(spacing) <= 0:
+            raise InputError(f"spacing must be three positive numbers (mm), got {spacing}.")
+        image.SetSpacing(spacing)
     return image
+
+
+@dataclass
+class LabelMap:
+    """A label image and the names of its labels."""
+
+    image: object  # SimpleITK.Image of integer labels
+    labels: dict  # name -> label value
+
+
+def read_segmentation(path, segments=None) -> LabelMap:
+    """Read a Slicer segmentation (.seg.nrrd) into a label map, segments chosen by name.
+
+    Parameters
+    ----------
+    segments : list of names, optional (all segments by default), labelled 1, 2, ... in
+        that order (later ones win where segments overlap)
+    """
+    import SimpleITK as sitk
+    import slicerio
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"segmentation {str(path)!r} does not exist; check the path.")
+    seg = slicerio.read_segmentation(str(path))
+    names = [s_["name"] for s_ in seg["segments"]]
+    chosen = names if segments is None else list(segments)
+    missing = [n for n in chosen if n not in names]
+    if missing:
+        raise InputError(f"segment(s) {missing} not in {path.name}; it has {names}.")
+    label_arr = None
+    labels = {}
+    for value, name in enumerate(chosen, start=1):
+        mask = slicerio.segment_mask(seg, name)  # i, j, k order
+        if label_arr is None:
+            label_arr = np.zeros(mask.shape, np.uint16)
+        label_arr[mask] = value
+        labels[name] = value
+    ijk_to_lps = np.asarray(seg["ijkToLPS"], float)
+    spacing = np.linalg.norm(ijk_to_lps[:3, :3], axis=0)
+    direction = ijk_to_lps[:3, :3] / spacing
+    image = sitk.GetImageFromArray(np.ascontiguousarray(label_arr.transpose(2, 1, 0)))
+    image.SetSpacing(tuple(spacing))
+    image.SetOrigin(tuple(ijk_to_lps[:3, 3]))
+    image.SetDirection(tuple(direction.ravel()))
+    return LabelMap(image, labels)
+
+
+def crop(image, box_mm=None, box_voxels=None):
+    """Crop to a box: ((x0, y0, z0), (x1, y1, z1)) in physical mm or in voxel indices."""
+    import SimpleITK as sitk
+
+    size = np.array(image.GetSize())
+    if box_mm is not None:
+        corners = np.array([[box_mm[i][0], box_mm[j][1], box_mm[k][2]] for i in (0, 1) for j in (0, 1) for k in (0, 1)], float)
+        idx = np.array([image.TransformPhysicalPointToContinuousIndex(tuple(c)) for c in corners])
+        lo = np.floor(idx.min(axis=0)).astype(int)
+        hi = np.ceil(idx.max(axis=0)).astype(int) + 1
+    elif box_voxels is not None:
+        lo, hi = np.asarray(box_voxels[0], int), np.asarray(box_voxels[1], int) + 1
+    else:
+        return image
+    lo = np.clip(lo, 0, size)
+    hi = np.clip(hi, 0, size)
+    if np.any(hi <= lo):
+        raise InputError(f"the crop box misses the image (voxels {lo.tolist()}..{(hi - 1).tolist()}, image size "
+                         f"{size.tolist()}); check the box and its units.")
+    return sitk.RegionOfInterest(image, [int(v) for v in hi - lo], [int(v) for v in lo])
+
+
+def denoise(image, median_radius: int = 1, time_step: float = 0.001, iterations: int = 10):
+    """Median filter (radius in voxels) then curvature flow, as float32 (thesis B.1, App. B).
+
+    ``time_step`` is on the unit voxel grid, as in the thesis: its default is the thesis'
+    0.001, and the explicit scheme is stable up to the CFL bound 2^-3 = 0.125 of a unit
+    3-D grid, beyond which it is refused. (ITK's filter takes the step in physical units,
+    mm^2; it is given ``time_step * min(spacing)^2``, the same flow on the voxel grid.)
+    """
+    import SimpleITK as sitk
+
+    if time_step <= 0 or time_step > CFL_TIME_STEP_3D:
+        raise InputError(f"curvature-flow time step {time_step} is outside (0, {CFL_TIME_STEP_3D}] (the "
+                         "2^-n CFL stability bound in 3-D); use e.g. the thesis' 0.001 or 0.0625.")
+    if median_radius < 0 or iterations < 0:
+        raise InputError("median radius and curvature-flow iterations must be >= 0.")
+    out = image if image.GetPixelID() == sitk.sitkFloat32 else sitk.Cast(image, sitk.sitkFloat32)
+    if median_radius > 0:
+        out = sitk.Median(out, [int(median_radius)] * 3)
+    if iterations > 0:
+        physical_step = float(time_step) * min(image.GetSpacing()) ** 2
+        out = sitk.CurvatureFlow(out, timeStep=physical_step, numberOfIterations=int(iterations))
+    return sitk.Cast(out, sitk.sitkFloat32)
+
+
+@dataclass
+class ThresholdReport:
+    lower: float
+    upper: float
+    method: str  # "window" | "otsu" | "multiotsu"
+    intensity_range: tuple  # (min, max) seen in the image
+
+
+def threshold(image, lower=None, upper=None, auto: str | None = None, classes: int = 3):
+    """Binary mask of an intensity window, given or automatic (scikit-image's Otsu/multi-Otsu).
+
+    With ``auto="otsu"`` the window is [otsu, max]; with ``"multiotsu"`` the top class of
+    ``classes`` classes. Returns (mask, ThresholdReport).
+
+    Raises
+    ------
+    InputError
+        When the window selects nothing: the message gives the intensity range seen.
+    """
+    import SimpleITK as sitk
+
+    arr = sitk.GetArrayViewFromImage(image)
+    lo_seen, hi_seen = float(arr.min()), float(arr.max())
+    if auto is not None:
+        from skimage import filters
+
+        sample = arr.ravel()[:: max(1, arr.size // 2_000_000)]
+        if auto == "otsu":
+            t = float(filters.threshold_otsu(sample))
+        elif auto == "multiotsu":
+            t = float(filters.threshold_multiotsu(sample, classes=classes)[-1])
+        else:
+            raise InputError(f"unknown automatic threshold {auto!r}; use 'otsu' or 'multiotsu'.")
+        lower = t if lower is None else lower
+        upper = hi_seen if upper is None else upper
+        method = auto
+    else:
+        if lower is None and upper is None:
+            raise InputError("give an intensity window (lower and/or upper) or an automatic method (--auto).")
+        lower = lo_seen if lower is None else float(lower)
+        upper = hi_seen if upper is None else float(upper)
+        method = "window"
+    mask = sitk.BinaryThreshold(image, float(lower), float(upper), 1, 0)
+    if not sitk.GetArrayViewFromImage(mask).any():
+        raise InputError(f"the mask is empty after thresholding: the window [{lower:g}, {upper:g}] selects no "
+                         f"voxel; the image's intensities range over [{lo_seen:g}, {hi_seen:g}].")
+    return mask, ThresholdReport(float(lower), float(upper), method, (lo_seen, hi_seen))
+
+
+def remove_markers(mask, image, marker_lower: float, margin_mm: float | None = None):
+    """Take registration markers (voxels brighter than ``marker_lower``, sand/clay beads) and
+    a margin around them (default one voxel: their blurred rims) out of a tissue mask."""
+    import SimpleITK as sitk
+
+    markers = sitk.BinaryThreshold(image, float(marker_lower), 1e30, 1, 0)
+    margin = min(image.GetSpacing()) if margin_mm is None else margin_mm
+    if margin > 0:
+        markers = sitk.BinaryDilate(markers, _ball_radius_voxels(image, margin), sitk.sitkBall)
+    return sitk.Cast((mask > 0) & (markers == 0), sitk.sitkUInt8)
+
+
+def _ball_radius_voxels(image, radius_mm: float):
+    return [max(1, int(round(radius_mm / s))) for s in image.GetSpacing()]
+
+
+def clean_mask(mask, opening_mm: float = 0.0, closing_mm: float = 0.0, seed_mm=None,
+               fill_holes: bool = False):
+    """Morphological opening / closing with a ball (radius in mm), then the component that
+    holds the seed point (physical mm), or the largest one; holes filled optionally.
+
+    Raises
+    ------
+    InputError
+        When the seed lies outside the image or outside the foreground.
+    """
+    import SimpleITK as sitk
+
+    out = sitk.Cast(mask > 0, sitk.sitkUInt8)
+    if closing_mm > 0:
+        out = sitk.BinaryMorphologicalClosing(out, _ball_radius_voxels(out, closing_mm), sitk.sitkBall)
+    if opening_mm > 0:
+        out = sitk.BinaryMorphologicalOpening(out, _ball_radius_voxels(out, opening_mm), sitk.sitkBall)
+    if not sitk.GetArrayViewFromImage(out).any():
+        raise InputError(f"nothing is left after opening with a {opening_mm} mm ball; use a smaller radius.")
+    cc = sitk.ConnectedComponent(out)
+    del out
+    if seed_mm is not None:
+        idx = cc.TransformPhysicalPointToIndex(tuple(float(v) for v in seed_mm))
+        if any(i < 0 or i >= n for i, n in zip(idx, cc.GetSize())):
+            raise InputError(f"the seed point {tuple(seed_mm)} mm lies outside the image; give a point on the valve.")
+        label = cc[idx]
+        if label == 0:
+            raise InputError(f"the seed point {tuple(seed_mm)} mm (voxel {idx}) is not in the foreground after "
+                             "thresholding; move it onto the leaflet or widen the window.")
+        out = sitk.Cast(cc == label, sitk.sitkUInt8)
+    else:
+        relabel = sitk.RelabelComponent(cc, sortByObjectSize=True)
+        out = sitk.Cast(relabel == 1, sitk.sitkUInt8)
+    if fill_holes:
+        out = sitk.BinaryFillhole(out)
+    return out
+
+
+@dataclass
+class SegmentResult:
+    mesh: Mesh
+    mask: object
+    threshold: ThresholdReport
+    report: dict
+
+
+def segment(image, lower=None, upper=None, auto=None, median_radius: int = 1, time_step: float = 0.001,
+            iterations: int = 10, opening_mm: float = 0.0, closing_mm: float = 0.0, seed_mm=None,
+            fill_holes: bool = False, smoothing_iterations: int = 20, pass_band: float = 0.1,
+            target_triangles: int | None = None, marker_lower: float | None = None,
+            progress=None) -> SegmentResult:
+    """The image chain: denoise -> threshold -> clean up -> surface (thesis Ch. 3 B).
+
+    With ``marker_lower`` (default: the window's upper limit, when one is given) voxels
+    brighter than it are markers and are taken out with a one-voxel margin before the
+    morphology; a closing then fills the dents they leave.
+    """
+    report = progress or (lambda f, m="": None)
+    report(0.0, "denoising")
+    smooth = denoise(image, median_radius, time_step, iterations)
+    report(0.4, "thresholding")
+    mask, thr = threshold(smooth, lower, upper, auto)
+    if marker_lower is None and upper is not None:
+        marker_lower = upper
+    if marker_lower is not None:
+        mask = remove_markers(mask, smooth, marker_lower)
+    del smooth  # the largest intermediate: free it before the morphology
+    report(0.5, "morphology and components")
+    cleaned = clean_mask(mask, opening_mm, closing_mm, seed_mm, fill_holes)
+    report(0.7, "surface")
+    mesh = mask_surface(cleaned, smoothing_iterations, pass_band, target_triangles)
+    report(1.0, "done")
+    return SegmentResult(mesh, cleaned, thr, {"threshold": thr.__dict__, "voxels": int(
+        __import__("SimpleITK").GetArrayViewFromImage(cleaned).sum()), "triangles": mesh.n_faces})
 
 
 def mask_surface(mask, smoothing_iterations: int = 20, pass_band: float = 0.1,
@@ -57,23 +313,28 @@ def mask_surface(mask, smoothing_iterations: int = 20, pass_band: float = 0.1,
 
     if mask.GetDimension() != 3:
         raise InputError(f"the mask is {mask.GetDimension()}-D; a 3-D volume is needed.")
-    arr = (sitk.GetArrayViewFromImage(mask) != 0).astype(np.uint8)
-    if not arr.any():
+    view = sitk.GetArrayViewFromImage(mask)
+    if not view.any():
         raise InputError("the mask is empty: no voxel is inside; check the label or threshold.")
-    # One voxel of background padding so the surface closes at the volume's faces.
-    arr = np.pad(arr, 1)
+    # One voxel of background padding so the surface closes at the volume's faces (one
+    # uint8 copy, which VTK then reads without copying again).
+    arr = np.zeros(tuple(n + 2 for n in view.shape), np.uint8)
+    arr[1:-1, 1:-1, 1:-1] = view != 0
+    del view
     img = vtkImageData()
     img.SetDimensions(arr.shape[2], arr.shape[1], arr.shape[0])
     img.SetOrigin(-1.0, -1.0, -1.0)  # index coordinates, padding included
     img.SetSpacing(1.0, 1.0, 1.0)
-    img.GetPointData().SetScalars(ns.numpy_to_vtk(arr.ravel(), deep=True))
+    img.GetPointData().SetScalars(ns.numpy_to_vtk(arr.ravel(), deep=False))
     fe = vtkFlyingEdges3D()
     fe.SetInputData(img)
     fe.SetValue(0, 0.5)
     fe.ComputeNormalsOff()
     fe.ComputeGradientsOff()
+    fe.ComputeScalarsOff()
     fe.Update()
     poly = fe.GetOutput()
+    del img, arr
     if smoothing_iterations > 0:
         sm = vtkWindowedSincPolyDataFilter()
         sm.SetInputData(poly)
@@ -118,3 +379,25 @@ def label_surface(label_map, label: int, **kwargs) -> Mesh:
     mask = sitk.GetImageFromArray(np.isclose(arr, label).astype(np.uint8))
     mask.CopyInformation(label_map)
     return mask_surface(mask, **kwargs)
+
+
+def label_surfaces(label_map, labels: dict | None = None, largest_piece: bool = True, **kwargs) -> dict:
+    """One surface per label: {name: Mesh} from a label map and a {name: value} table.
+
+    Without a table every nonzero label gets the name "label_<value>". With
+    ``largest_piece`` only the largest connected piece of each label is kept (islands of
+    a manual segmentation are dropped).
+    """
+    import SimpleITK as sitk
+
+    if isinstance(label_map, LabelMap):
+        labels = labels or label_map.labels
+        label_map = label_map.image
+    if labels is None:
+        values = np.unique(sitk.GetArrayViewFromImage(label_map))
+        labels = {f"label_{int(v)}": int(v) for v in values if v != 0}
+    out = {}
+    for name, value in labels.items():
+        mesh = label_surface(label_map, value, **kwargs)
+        out[name] = mesh.split_components()[0] if largest_piece else mesh
+    return out

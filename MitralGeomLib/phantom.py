@@ -349,13 +349,14 @@ def voxelize(mesh: Mesh, spacing: float, margin: float = 2.0):
 
 
 def make_phantom_image(phantom: Phantom | None = None, spacing: float = 0.25, *,
-                       tissue_intensity: float = 1000.0, noise_sd: float = 100.0,
+                       tissue_intensity: float = 1000.0, bead_intensity: float = 2500.0, noise_sd: float = 100.0,
                        beads: int = 12, bead_radius_mm: float = 0.6, fog_specks: int = 300,
                        seed: int = 0) -> PhantomImage:
     """A micro-CT-like image of the phantom: bright tissue, noise, marker beads and fog.
 
-    Beads are bright spheres glued onto the atrial side (centre just above the surface, as
-    the thesis' registration markers); fog specks are isolated bright voxels off the valve.
+    Beads are spheres brighter than tissue (sand/clay markers), glued onto the atrial side
+    (centre just above the surface, as the thesis' registration markers); fog specks are
+    isolated voxels of tissue brightness off the valve.
     """
     import SimpleITK as sitk
 
@@ -377,7 +378,7 @@ def make_phantom_image(phantom: Phantom | None = None, spacing: float = 0.25, *,
         sl = tuple(slice(max(0, idx[ax] - r), idx[ax] + r + 1) for ax in (2, 1, 0))
         pz, py, px = (zyx[k][sl] * spacing + origin[2 - k] for k in range(3))
         inside = (px - c[0]) ** 2 + (py - c[1]) ** 2 + (pz - c[2]) ** 2 <= bead_radius_mm ** 2
-        arr[sl][inside] = 1.0
+        arr[sl][inside] = bead_intensity / tissue_intensity
     # Fog: single bright voxels at least 2 mm from the tissue.
     from scipy import ndimage
 

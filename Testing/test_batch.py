@@ -1,0 +1,77 @@
+import csv
+import json
+
+import numpy as np
+import pytest
+
+import MitralGeomLib as mg
+from MitralGeomLib.cli import main
+
+from conftest import sphere_mesh
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("inputs")
+    paths = []
+    for i in range(3):
+        ph = mg.make_phantom(n_omega=100, n_s=16, transform="random", seed=i)
+        paths.append(str(mg.write_mesh(ph.mesh, d / f"valve{i}.vtp")))
+    paths.append(str(mg.write_mesh(sphere_mesh(10.0, 30), d / "blob.vtp")))
+    (d / "broken.vtp").write_text("not a mesh")
+    paths.append(str(d / "broken.vtp"))
+    return paths
+
+
+def read_summary(out):
+    with open(out / "summary.csv") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_batch_reports_failures_and_resumes(inputs, tmp_path, capsys):
+    out = tmp_path / "batch"
+    args = ["batch", *inputs, "--out", str(out), "--workers", "2", "-K", "6", "-L", "12"]
+    assert main(args) == 2  # some inputs failed
+    rows = read_summary(out)
+    status = {r["input"].split("/")[-1]: r["status"] for r in rows}
+    assert status == {"valve0.vtp": "ok", "valve1.vtp": "ok", "valve2.vtp": "ok", "blob.vtp": "failed",
+                      "broken.vtp": "failed"}
+    errors = {r["input"].split("/")[-1]: r["error"] for r in rows}
+    assert "no hole" in errors["blob.vtp"] and "no triangles" in errors["broken.vtp"]
+    assert "failed: " in capsys.readouterr().err
+    # rerun: finished inputs are skipped, failed ones tried again
+    assert main(args) == 2
+    again = {r["input"].split("/")[-1]: r["status"] for r in read_summary(out)}
+    assert again["valve0.vtp"] == "skipped (done)" and again["blob.vtp"] == "failed"
+
+
+def test_batch_on_a_local_dask_cluster_gives_identical_results(inputs, tmp_path):
+    from dask.distributed import LocalCluster
+
+    good = inputs[:2]
+    local = tmp_path / "local"
+    assert main(["batch", *good, "--out", str(local), "--workers", "1", "-K", "6", "-L", "12"]) == 0
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster:
+        dist = tmp_path / "dask"
+        assert main(["batch", *good, "--out", str(dist), "--scheduler", cluster.scheduler_address,
+                     "-K", "6", "-L", "12"]) == 0
+    for a, b in zip(sorted(local.glob("*/fields.npz")), sorted(dist.glob("*/fields.npz"))):
+        with np.load(a) as za, np.load(b) as zb:
+            for k in za.files:
+                assert np.array_equal(za[k], zb[k])
+    ma = [json.loads(p.read_text())["leaflets"]["valve"]["measurements"] for p in sorted(local.glob("*/model.json"))]
+    mb = [json.loads(p.read_text())["leaflets"]["valve"]["measurements"] for p in sorted(dist.glob("*/model.json"))]
+    assert ma == mb
+
+
+def test_average_command_writes_population_report(inputs, tmp_path):
+    out = tmp_path / "b"
+    main(["batch", *inputs[:3], "--out", str(out), "--workers", "2", "-K", "6", "-L", "12"])
+    results = sorted(str(p.parent) for p in out.glob("*/model.json"))
+    mean = tmp_path / "mean"
+    assert main(["average", *results, "--out", str(mean)]) == 0
+    names = {p.name for p in mean.iterdir()}
+    assert {"scree.png", "modes.png", "measurements.csv", "population.json", "model.json", "medial.vtp"} <= names
+    rows = list(csv.reader(open(mean / "measurements.csv")))
+    assert [r[0] for r in rows[1:]][-2:] == ["mean", "sd"] and len(rows) == 1 + 3 + 2
