@@ -64,7 +64,18 @@ def _run_analysis(meshes, out, settings, overwrite: bool, level=None) -> int:
 
     progress = _progress_bar("analyze")
     model = analyze(meshes, settings, progress=progress)
-    model.save(out, overwrite=overwrite, extra=lambda tmp: write_report(model, tmp))
+
+    def extra(tmp):
+        write_report(model, tmp)
+        if level is not None:  # the surfaces again at the asked level of detail
+            from .mesh import write_mesh
+
+            sub = tmp / f"level_{level:g}"
+            sub.mkdir()
+            for name, mesh in model.surfaces(level).items():
+                write_mesh(mesh, sub / f"{name.replace('/', '_')}.vtp")
+
+    model.save(out, overwrite=overwrite, extra=extra)
     meas = model.measurements()
     print(f"wrote the valve model and report to {out}")
     for k in ("Annulus perimeter", "Commissural width", "AP distance", "Annulus height", "Mean thickness"):
@@ -173,7 +184,7 @@ def cmd_analyze(args) -> int:
         raise InputError("give a leaflet mesh (MESH) or one or more --leaflet NAME=MESH.")
     if "valve" in meshes and len(meshes) > 1:
         raise InputError("give either one MESH or several --leaflet NAME=MESH, not both.")
-    return _run_analysis(meshes, Path(args.out), _settings_from_args(args), args.overwrite)
+    return _run_analysis(meshes, Path(args.out), _settings_from_args(args), args.overwrite, args.level)
 
 
 def cmd_demo(args) -> int:
@@ -336,6 +347,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="one leaflet of the valve (repeat; all share one superquadric)")
     p.add_argument("--out", required=True, help="result folder")
     p.add_argument("--overwrite", action="store_true", help="replace an existing result")
+    p.add_argument("--level", type=float,
+                   help="also write the surfaces at this level of detail (energy fraction in (0, 1])")
     add_model_options(p)
     p.set_defaults(run=cmd_analyze)
 

@@ -46,6 +46,7 @@ class AlignedValve:
     ventricular: SpectralField
     annulus: np.ndarray  # eta of the annulus on the common omega grid
     free_edge: np.ndarray
+    attributes: dict  # name -> SpectralField in the common domain
 
 
 def align(model: ValveModel, name: str = "", K: int | None = None, L: int | None = None) -> AlignedValve:
@@ -60,8 +61,9 @@ def align(model: ValveModel, name: str = "", K: int | None = None, L: int | None
     L = leaf.atrial.L if L is None else L
     fa = _turn_field(leaf.atrial.resized(K, L), delta)
     fv = _turn_field(leaf.ventricular.resized(K, L), delta)
+    attrs = {a: _turn_field(f.resized(K, L), delta) for a, f in leaf.attributes.items()}
     return AlignedValve(name, np.array([sq.a1, sq.a2, sq.a3, sq.e1, sq.e2]), fa, fv,
-                        leaf.annulus(_OMEGA_GRID - delta), leaf.free_edge(_OMEGA_GRID - delta))
+                        leaf.annulus(_OMEGA_GRID - delta), leaf.free_edge(_OMEGA_GRID - delta), attrs)
 
 
 def _model_from(shape, atrial, ventricular, annulus, free_edge, settings) -> ValveModel:
@@ -142,6 +144,11 @@ def analyze_population(models: dict, n_modes: int | None = None) -> Population:
     mean_d = D.mean(axis=0)
     settings = next(iter(models.values())).settings
     mean_model = _model_from_descriptor(mean_d, K, L, settings)
+    # Attributes every valve carries are averaged in the same domain (they are not part of
+    # the shape descriptors the modes are computed from).
+    shared = set.intersection(*[set(v.attributes) for v in valves])
+    mean_model._main.attributes = {a: SpectralField(np.mean([v.attributes[a].coefficients for v in valves], axis=0))
+                                   for a in sorted(shared)}
     X = D - mean_d
     # Every block is dimensionless already (log size, size ratios, exponents, deviations over
     # size, rims in radians), so the PCA takes them as they are: weighting blocks by their

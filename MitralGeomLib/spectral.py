@@ -46,7 +46,11 @@ def _nufft2(u, omega, coefficients, eps=_EPS):
 def _nufft1(u, omega, values, shape, eps=_EPS):
     import finufft
 
-    return finufft.nufft2d1(u, omega, np.ascontiguousarray(values, np.complex128), n_modes=shape, isign=-1, eps=eps)
+    # One thread: FINUFFT's multi-threaded spreading adds the samples' contributions in a
+    # varying order, so its type-1 results (and every fit after them) would differ from run
+    # to run in the last bits. Type 2 interpolates each point on its own and stays threaded.
+    return finufft.nufft2d1(u, omega, np.ascontiguousarray(values, np.complex128), n_modes=shape, isign=-1,
+                            eps=eps, nthreads=1)
 
 
 def _wrap(omega):

@@ -178,3 +178,26 @@ def test_demo_writes_report_and_figures(tmp_path):
     assert "Annulus perimeter" in html and "thickness_3d.png" in html
     rep = json.loads((out / "report.json").read_text())
     assert rep["measurements"]["Mean thickness"]["unit"] == "mm"
+
+
+def test_cli_analyze_with_leaflets_and_level(tmp_path):
+    a = mg.make_phantom(n_omega=120, n_s=20, leaflet="anterior")
+    p = mg.make_phantom(n_omega=120, n_s=20, leaflet="posterior")
+    fa, fp = mg.write_mesh(a.mesh, tmp_path / "a.vtp"), mg.write_mesh(p.mesh, tmp_path / "p.vtp")
+    out = tmp_path / "res"
+    assert main(["analyze", "--leaflet", f"anterior={fa}", "--leaflet", f"posterior={fp}", "--out", str(out),
+                 "--level", "0.99", "-K", "8", "-L", "16"]) == 0
+    full = mg.read_mesh(out / "anterior_medial.vtp")
+    low = mg.read_mesh(out / "level_0.99" / "anterior_medial.vtp")
+    assert low.n_points == full.n_points and not np.allclose(low.points, full.points)
+    assert np.abs(low.points - full.points).max() < 0.5  # 99% of the power: a close surface
+    assert set(ValveModel.load(out).leaflets) == {"anterior", "posterior"}
+
+
+def test_results_are_deterministic():
+    ph = mg.make_phantom(n_omega=100, n_s=16, transform="random", seed=0)
+    s = Settings(K=6, L=12)
+    a, b = analyze(ph.mesh, s), analyze(ph.mesh, s)
+    assert np.array_equal(a.atrial.coefficients, b.atrial.coefficients)
+    assert np.array_equal(a.ventricular.coefficients, b.ventricular.coefficients)
+    assert a.superquadric.parameters() == b.superquadric.parameters()

@@ -64,3 +64,15 @@ def test_population_needs_two_whole_valves(family):
     models, _ = family
     with pytest.raises(mg.InputError, match="at least two"):
         analyze_population({"only": next(iter(models.values()))})
+
+
+def test_attributes_are_averaged():
+    models = {}
+    for i, offset in enumerate((1.0, 3.0)):
+        ph = mg.make_phantom(n_omega=160, n_s=24, transform="random", seed=10 + i)
+        mesh = ph.mesh.copy()
+        mesh.point_data["stiffness"] = np.full(mesh.n_points, offset)  # a constant attribute
+        models[f"a{i}"] = mg.analyze(mesh, SETTINGS, point_data_attributes=["stiffness"])
+    pop = analyze_population(models)
+    vals = pop.mean.surfaces()["medial"].point_data["stiffness"]
+    assert np.allclose(vals, 2.0, atol=0.01)
