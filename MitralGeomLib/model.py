@@ -382,7 +382,8 @@ def _inject_failure_hook(stage: str):
         raise StageError(f"stage '{stage}' failed (injected by MITRALGEOM_FAIL_STAGE for testing).")
 
 
-def analyze(mesh, settings: Settings | None = None, progress=None, point_data_attributes=()) -> ValveModel:
+def analyze(mesh, settings: Settings | None = None, progress=None, point_data_attributes=(),
+            attribute_mesh: Mesh | None = None) -> ValveModel:
     """Fit the whole model to a leaflet surface, or to several leaflet surfaces of one valve.
 
     Parameters
@@ -395,6 +396,10 @@ def analyze(mesh, settings: Settings | None = None, progress=None, point_data_at
     progress : callable(fraction, message), optional
     point_data_attributes : names of scalar point-data arrays of the input to model as
         fields too (vector arrays component-wise as "<name>_<i>").
+    attribute_mesh : Mesh, optional
+        A second mesh of the same valve (e.g. a strain or fibre map on another
+        discretisation) that carries those arrays instead of the leaflet mesh: its vertices
+        are placed in (eta, omega) by projection on the fitted superquadric.
 
     Raises
     ------
@@ -472,15 +477,24 @@ def analyze(mesh, settings: Settings | None = None, progress=None, point_data_at
         ann = Boundary.fit(part.annulus_eta_omega[:, 0], part.annulus_eta_omega[:, 1], s.boundary_harmonics, omega_range)
         fre = Boundary.fit(part.free_edge_eta_omega[:, 0], part.free_edge_eta_omega[:, 1], s.boundary_harmonics, omega_range)
         attrs = {}
+        source = attribute_mesh if attribute_mesh is not None else m
+        if attribute_mesh is not None and point_data_attributes and len(meshes) > 1:
+            raise InputError("attribute_mesh goes with a single leaflet mesh; with several leaflets put the "
+                             "arrays on each leaflet mesh.")
         for aname in point_data_attributes:
-            if aname not in m.point_data:
-                raise InputError(f"point-data array {aname!r} is not on leaflet {name!r}; it has {sorted(m.point_data)}.")
-            vals = np.asarray(m.point_data[aname], float)
+            if aname not in source.point_data:
+                raise InputError(f"point-data array {aname!r} is not on "
+                                 f"{'the attribute mesh' if attribute_mesh is not None else f'leaflet {name!r}'}; "
+                                 f"it has {sorted(source.point_data)}.")
+            vals = np.asarray(source.point_data[aname], float)
             comps = [vals] if vals.ndim == 1 else [vals[:, j] for j in range(vals.shape[1])]
             for j, comp in enumerate(comps):
                 key = aname if len(comps) == 1 else f"{aname}_{j}"
-                side_mesh, vmap = part.atrial
-                smp = deviation_samples(side_mesh, sq, rims, s.rim_band_mm, values=comp[vmap])
+                if attribute_mesh is None:  # sampled on the atrial side's vertices
+                    side_mesh, vmap = part.atrial
+                    smp = deviation_samples(side_mesh, sq, rims, s.rim_band_mm, values=comp[vmap])
+                else:  # every vertex of the other mesh, wherever it lies on the valve
+                    smp = deviation_samples(attribute_mesh, sq, rims, s.rim_band_mm, values=comp)
                 attrs[key] = fit_field(smp.eta, smp.omega, smp.deviation, smp.weight, s.spectral())
         leaflets[name] = LeafletModel(name, part.kind, fields_["atrial"], fields_["ventricular"], ann, fre,
                                       omega_range, part.annulus, part.free_edge, part, {}, attrs)

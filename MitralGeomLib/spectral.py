@@ -293,16 +293,32 @@ class ToeplitzNormal:
         n2 = np.arange(-2 * L, 2 * L + 1) % self.fft_shape[1]
         emb[np.ix_(n1, n2)] = kernel
         self.kernel_hat = sfft.fft2(emb)
-        self._i1 = np.arange(-K, K + 1) % self.fft_shape[0]
-        self._i2 = np.arange(-L, L + 1) % self.fft_shape[1]
+        # Zero outside the four corner blocks that `_embed` rewrites on every application.
+        self._buffer = np.zeros(self.fft_shape, np.complex128)
         self.rhs = None if data is None else _nufft1(u, omega, (weights * data).astype(np.complex128), self.shape)
         self.data_energy = None if data is None else float(np.sum(weights * data ** 2))
 
+    def _embed(self, c: np.ndarray) -> np.ndarray:
+        """c on the (4K+2) x (4L+2) grid: mode k at index k mod N, in four corner blocks."""
+        K, L = self.K, self.L
+        n1, n2 = self.fft_shape
+        emb = self._buffer
+        emb[:K + 1, :L + 1] = c[K:, L:]
+        emb[:K + 1, n2 - L:] = c[K:, :L]
+        emb[n1 - K:, :L + 1] = c[:K, L:]
+        emb[n1 - K:, n2 - L:] = c[:K, :L]
+        return emb
+
     def apply(self, c: np.ndarray) -> np.ndarray:
-        emb = np.zeros(self.fft_shape, np.complex128)
-        emb[np.ix_(self._i1, self._i2)] = c
-        out = self._fft.ifft2(self._fft.fft2(emb) * self.kernel_hat)
-        return out[np.ix_(self._i1, self._i2)]
+        K, L = self.K, self.L
+        n1, n2 = self.fft_shape
+        out = self._fft.ifft2(self._fft.fft2(self._embed(c)) * self.kernel_hat, overwrite_x=True)
+        res = np.empty_like(c)
+        res[K:, L:] = out[:K + 1, :L + 1]
+        res[K:, :L] = out[:K + 1, n2 - L:]
+        res[:K, L:] = out[n1 - K:, :L + 1]
+        res[:K, :L] = out[n1 - K:, n2 - L:]
+        return res
 
     def objective_data(self, c: np.ndarray, Gc: np.ndarray | None = None) -> float:
         """1/2 sum w |Ac - d|^2 from the normal operator alone."""

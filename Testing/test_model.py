@@ -105,6 +105,22 @@ def test_point_data_attribute_is_modelled():
     assert np.sqrt(np.mean(err[(srow > 0.1) & (srow < 0.9)] ** 2)) < 0.05
 
 
+def test_attribute_from_a_second_mesh_and_vector_components():
+    ph = mg.make_phantom()
+    other = mg.make_phantom(n_omega=180, n_s=30).mesh  # the same valve, another discretisation
+    other.point_data["fibre"] = np.stack([other.points[:, 0], 2 * other.points[:, 1]], 1)
+    model = analyze(ph.mesh, Settings(K=8, L=16), point_data_attributes=["fibre"], attribute_mesh=other)
+    surf = model.surfaces()["medial"]
+    n_s, n_w = model.settings.n_s, model.settings.n_omega
+    srow = np.repeat(np.linspace(0, 1, n_s), n_w)
+    inner = (srow > 0.1) & (srow < 0.9)
+    # x and 2y of the valve, sampled on both sides of the other mesh: close to the medial x, 2y
+    assert np.sqrt(np.mean((surf.point_data["fibre_0"] - surf.points[:, 0])[inner] ** 2)) < 0.1
+    assert np.sqrt(np.mean((surf.point_data["fibre_1"] - 2 * surf.points[:, 1])[inner] ** 2)) < 0.2
+    with pytest.raises(mg.InputError, match="not on the attribute mesh"):
+        analyze(ph.mesh, Settings(K=4, L=8), point_data_attributes=["strain"], attribute_mesh=other)
+
+
 def test_save_load_round_trip_is_exact(clean, tmp_path):
     _, model = clean
     model.save(tmp_path / "r")

@@ -197,3 +197,15 @@ def test_feature_size_warm_start_and_edge_length(clean_model):
     e = med.edges()[0]
     lengths = np.linalg.norm(med.points[e[:, 0]] - med.points[e[:, 1]], axis=1)
     assert 0.25 < np.median(lengths) < 0.75
+
+
+@pytest.mark.parametrize("K,L", [(0, 3), (2, 0), (0, 0), (3, 5)])
+def test_toeplitz_operator_equals_two_nuffts(K, L):
+    from MitralGeomLib.spectral import DirectNormal, ToeplitzNormal
+
+    rng = np.random.default_rng(K * 10 + L)
+    u, w, wt = rng.uniform(-3, 3, 500), rng.uniform(-3, 3, 500), rng.uniform(0.5, 1, 500)
+    c = rng.normal(size=(2 * K + 1, 2 * L + 1)) + 1j * rng.normal(size=(2 * K + 1, 2 * L + 1))
+    a = ToeplitzNormal(u, w, wt, K, L).apply(c)
+    b = DirectNormal(u, w, wt, K, L).apply(c)
+    assert np.abs(a - b).max() <= 1e-9 * np.abs(b).max()
