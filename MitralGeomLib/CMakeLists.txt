@@ -15,6 +15,7 @@ set(MODULE_PYTHON_SCRIPTS
   imaging.py
   measures.py
   model.py
+  mrml.py
   mesh.py
   partition.py
   phantom.py

@@ -1,0 +1,210 @@
+"""Bridge between MRML nodes (3D Slicer's scene) and the library's objects. Qt-free.
+
+Slicer is imported inside the functions, so the library imports without it. Every function
+takes the scene as an argument. MRML holds coordinates in RAS; the library in LPS: points
+are converted on the way in (RAS -> LPS) and out (LPS -> RAS).
+
+Results of one analysed valve go into one subject-hierarchy folder: model nodes (the
+superquadric band, atrial, ventricular and medial surfaces with their point scalars),
+closed-curve markups for the annulus and the free edge, a Metric/Value/Unit measurement
+table, a superquadric parameter table and a power-spectrum plot. Running again with the same
+folder name updates those nodes in place.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import InputError
+from .mesh import Mesh, from_vtk, to_vtk
+
+_LPS_RAS = np.array([-1.0, -1.0, 1.0])
+
+#: Node names inside a result folder, by role.
+ROLES = {
+    "superquadric": "superquadric", "atrial": "atrial surface", "ventricular": "ventricular surface",
+    "medial": "medial surface", "annulus": "annulus", "free_edge": "free edge",
+    "measurements": "measurements", "parameters": "superquadric parameters",
+    "spectrum_table": "power spectrum table", "spectrum_chart": "power spectrum",
+}
+
+
+def _ras_to_lps(points: np.ndarray) -> np.ndarray:
+    return np.asarray(points, float) * _LPS_RAS
+
+
+# ------------------------------------------------------------------ into the library
+def mesh_from_model_node(model_node) -> Mesh:
+    """`Mesh` (LPS) of a model node's polydata (RAS), point and cell arrays kept."""
+    if model_node is None or model_node.GetPolyData() is None:
+        raise InputError("the model node has no surface; choose a model that shows in the 3-D view.")
+    mesh = from_vtk(model_node.GetPolyData())
+    mesh.points = _ras_to_lps(mesh.points)
+    return mesh
+
+
+def mesh_from_segment(segmentation_node, segment_id: str) -> Mesh:
+    """`Mesh` (LPS) of one segment's closed-surface representation."""
+    import vtk
+
+    segmentation = segmentation_node.GetSegmentation() if segmentation_node is not None else None
+    if segmentation is None:
+        raise InputError("no segmentation node given.")
+    ids = [segmentation.GetNthSegmentID(i) for i in range(segmentation.GetNumberOfSegments())]
+    # An empty or unknown id makes Slicer's converters misbehave: check it first.
+    if not segment_id or segment_id not in ids:
+        raise InputError(f"segment {segment_id!r} is not in {segmentation_node.GetName()!r}; its segments are {ids}.")
+    segmentation_node.CreateClosedSurfaceRepresentation()
+    poly = vtk.vtkPolyData()
+    segmentation_node.GetClosedSurfaceRepresentation(segment_id, poly)
+    if poly.GetNumberOfPoints() == 0:
+        raise InputError(f"segment {segment_id!r} is empty; paint or threshold it first.")
+    mesh = from_vtk(poly)
+    mesh.points = _ras_to_lps(mesh.points)
+    return mesh
+
+
+def segment_id_by_name(segmentation_node, name: str) -> str:
+    segmentation = segmentation_node.GetSegmentation()
+    seg_id = segmentation.GetSegmentIdBySegmentName(name)
+    if not seg_id:
+        names = [segmentation.GetNthSegment(i).GetName() for i in range(segmentation.GetNumberOfSegments())]
+        raise InputError(f"no segment named {name!r} in {segmentation_node.GetName()!r}; its segments are {names}.")
+    return seg_id
+
+
+# ------------------------------------------------------------------ out of the library
+def _folder(scene, name: str):
+    import slicer
+
+    sh = slicer.vtkMRMLSubjectHierarchyNode.GetSubjectHierarchyNode(scene)
+    folder = sh.GetItemChildWithName(sh.GetSceneItemID(), name)
+    if not folder:
+        folder = sh.CreateFolderItem(sh.GetSceneItemID(), name)
+    return sh, folder
+
+
+def _children(sh, folder) -> list:
+    import vtk
+
+    ids = vtk.vtkIdList()
+    sh.GetItemChildren(folder, ids)
+    return [ids.GetId(i) for i in range(ids.GetNumberOfIds())]
+
+
+def _child_node_by_name(scene, sh, folder, class_name: str, name: str):
+    for item in _children(sh, folder):
+        node = sh.GetItemDataNode(item)
+        if node is not None and node.IsA(class_name) and node.GetName() == name:
+            return node
+    node = scene.AddNewNodeByClass(class_name, name)
+    item = sh.GetItemByDataNode(node)
+    if item:
+        sh.SetItemParent(item, folder)
+    else:  # without the Qt subject-hierarchy plugins nothing has made its item yet
+        sh.CreateItem(folder, node)
+    return node
+
+
+def update_model_node(node, mesh: Mesh, scalar: str | None = None, color_node_id: str | None = None,
+                      scalar_range=None):
+    """Put a mesh (LPS) into a model node (RAS), with an active scalar and its colours."""
+    ras = mesh.copy()
+    ras.points = ras.points * _LPS_RAS
+    node.SetAndObservePolyData(to_vtk(ras))
+    if node.GetDisplayNode() is None:
+        node.CreateDefaultDisplayNodes()
+    display = node.GetDisplayNode()
+    if scalar and scalar in mesh.point_data:
+        display.SetActiveScalarName(scalar)
+        display.SetScalarVisibility(True)
+        if color_node_id:
+            display.SetAndObserveColorNodeID(color_node_id)
+        lo, hi = scalar_range if scalar_range is not None else (float(np.min(mesh.point_data[scalar])),
+                                                                 float(np.max(mesh.point_data[scalar])))
+        display.SetScalarRangeFlag(display.UseManualScalarRange)
+        display.SetScalarRange(lo, hi)
+    return node
+
+
+def update_curve_node(node, curve_lps: np.ndarray):
+    import vtk
+
+    pts = vtk.vtkPoints()
+    for p in np.asarray(curve_lps, float) * _LPS_RAS:
+        pts.InsertNextPoint(*p)
+    node.SetControlPointPositionsWorld(pts)
+    return node
+
+
+def update_table_node(node, columns: dict):
+    """Fill a table node: {column name: list of str or float}."""
+    import vtk
+
+    table = node.GetTable()
+    table.Initialize()
+    for name, values in columns.items():
+        if values and isinstance(values[0], str):
+            arr = vtk.vtkStringArray()
+            for v in values:
+                arr.InsertNextValue(v)
+        else:
+            arr = vtk.vtkDoubleArray()
+            for v in values:
+                arr.InsertNextValue(float(v))
+        arr.SetName(name)
+        table.AddColumn(arr)
+    node.Modified()
+    return node
+
+
+def model_to_scene(scene, model, folder_name: str = "Mitral valve", level=None) -> dict:
+    """Write a `ValveModel` into one subject-hierarchy folder; returns {role: node}.
+
+    Running again with the same folder name updates the same nodes in place.
+    """
+    sh, folder = _folder(scene, folder_name)
+    nodes = {}
+    surfaces = model.surfaces(level)
+    sq = model.superquadric
+    lo = min(float(l.free_edge(np.linspace(-np.pi, np.pi, 90)).min()) for l in model.leaflets.values())
+    hi = max(float(l.annulus(np.linspace(-np.pi, np.pi, 90)).max()) for l in model.leaflets.values())
+    band = sq.surface((lo - 0.05, hi + 0.05), n_eta=24, n_omega=96)
+    nodes["superquadric"] = update_model_node(_child_node_by_name(scene, sh, folder, "vtkMRMLModelNode", ROLES["superquadric"]), band)
+    for role in ("atrial", "ventricular"):
+        nodes[role] = update_model_node(_child_node_by_name(scene, sh, folder, "vtkMRMLModelNode", ROLES[role]),
+                                        surfaces[role], "deviation", "vtkMRMLColorTableNodeFileColdToHotRainbow.txt")
+    t = surfaces["medial"].point_data["thickness"]
+    nodes["medial"] = update_model_node(_child_node_by_name(scene, sh, folder, "vtkMRMLModelNode", ROLES["medial"]),
+                                        surfaces["medial"], "thickness", "vtkMRMLColorTableNodeFileViridis.txt",
+                                        (float(np.floor(10 * t.min()) / 10), float(np.ceil(10 * t.max()) / 10)))
+    leaf = model._main
+    for role, curve in (("annulus", leaf.annulus_curve), ("free_edge", leaf.free_edge_curve)):
+        cls = "vtkMRMLMarkupsClosedCurveNode" if leaf.kind in ("valve", "open-valve", "single-sheet") else "vtkMRMLMarkupsCurveNode"
+        nodes[role] = update_curve_node(_child_node_by_name(scene, sh, folder, cls, ROLES[role]), curve)
+    meas = model.measurements()
+    nodes["measurements"] = update_table_node(
+        _child_node_by_name(scene, sh, folder, "vtkMRMLTableNode", ROLES["measurements"]),
+        {"Metric": list(meas), "Value": [meas[k] for k in meas], "Unit": [model.units(k) for k in meas]})
+    params = sq.parameters()
+    keys = ["a1", "a2", "a3", "e1", "e2", "theta", "x0", "y0", "z0"]
+    nodes["parameters"] = update_table_node(
+        _child_node_by_name(scene, sh, folder, "vtkMRMLTableNode", ROLES["parameters"]),
+        {"Parameter": keys, "Value": [params[k] for k in keys],
+         "Unit": ["mm", "mm", "mm", "", "", "rad", "mm", "mm", "mm"]})
+    # power spectrum of the atrial field, by omega order (summed over the eta order)
+    p = np.abs(leaf.atrial.coefficients) ** 2
+    _, l = leaf.atrial.mode_numbers()
+    per_l = p.sum(axis=0)
+    db = 10 * np.log10(np.maximum(per_l / per_l.max(), 1e-12))
+    table = update_table_node(_child_node_by_name(scene, sh, folder, "vtkMRMLTableNode", ROLES["spectrum_table"]),
+                              {"omega order": [float(v) for v in l], "atrial power (dB)": list(db)})
+    series = _child_node_by_name(scene, sh, folder, "vtkMRMLPlotSeriesNode", "atrial power")
+    series.SetAndObserveTableNodeID(table.GetID())
+    series.SetXColumnName("omega order")
+    series.SetYColumnName("atrial power (dB)")
+    chart = _child_node_by_name(scene, sh, folder, "vtkMRMLPlotChartNode", ROLES["spectrum_chart"])
+    if not chart.HasPlotSeriesNodeID(series.GetID()):
+        chart.AddAndObservePlotSeriesNodeID(series.GetID())
+    nodes["spectrum_table"], nodes["spectrum_chart"] = table, chart
+    return nodes

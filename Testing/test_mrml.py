@@ -1,0 +1,80 @@
+"""The MRML bridge on real MRML nodes (PyPI slicer-core; no Qt, no Slicer application)."""
+
+import numpy as np
+import pytest
+
+import MitralGeomLib as mg
+
+slicer = pytest.importorskip("slicer")
+
+
+@pytest.fixture()
+def scene():
+    scene = slicer.vtkMRMLScene()
+    app = slicer.vtkSlicerApplicationLogic()
+    app.SetMRMLScene(scene)
+    logics = []
+    for cls, name in (("vtkSlicerSegmentationsModuleLogic", "Segmentations"), ("vtkSlicerMarkupsLogic", "Markups"),
+                      ("vtkSlicerModelsLogic", "Models"), ("vtkSlicerTablesLogic", "Tables"),
+                      ("vtkSlicerSubjectHierarchyModuleLogic", "SubjectHierarchy"), ("vtkSlicerColorLogic", "Colors")):
+        logic = getattr(slicer, cls)()
+        if hasattr(logic, "SetMRMLApplicationLogic"):
+            logic.SetMRMLApplicationLogic(app)
+        logic.SetMRMLScene(scene)
+        app.SetModuleLogic(name, logic)
+        logics.append(logic)
+    slicer.mrmlScene = scene
+    yield scene
+    scene.Clear(1)
+
+
+def test_segment_and_model_round_trip_lps_ras(scene):
+    from MitralGeomLib import mrml
+
+    ph = mg.make_phantom(n_omega=80, n_s=12)
+    poly = mg.mesh.to_vtk(mg.Mesh(ph.mesh.points * [-1, -1, 1], ph.mesh.faces))  # RAS, as Slicer holds it
+    seg = scene.AddNewNodeByClass("vtkMRMLSegmentationNode", "valve segmentation")
+    seg.GetSegmentation().SetSourceRepresentationName("Closed surface")
+    seg_id = seg.AddSegmentFromClosedSurfaceRepresentation(poly, "leaflets")
+    back = mrml.mesh_from_segment(seg, seg_id)
+    assert back.n_faces == ph.mesh.n_faces
+    assert np.abs(back.points - ph.mesh.points).max() < 1e-6
+    assert mrml.segment_id_by_name(seg, "leaflets") == seg_id
+    with pytest.raises(mg.InputError, match="not in"):
+        mrml.mesh_from_segment(seg, "")
+    model = scene.AddNewNodeByClass("vtkMRMLModelNode", "leaflets model")
+    mrml.update_model_node(model, ph.mesh)
+    ras = slicer.util.arrayFromModelPoints(model)
+    assert np.allclose(ras, ph.mesh.points * [-1, -1, 1])
+    assert np.allclose(mrml.mesh_from_model_node(model).points, ph.mesh.points)
+
+
+def test_valve_model_into_one_folder_and_updated_in_place(scene):
+    from MitralGeomLib import mrml
+
+    ph = mg.make_phantom(n_omega=120, n_s=20)
+    model = mg.analyze(ph.mesh, mg.Settings(K=8, L=16))
+    nodes = mrml.model_to_scene(scene, model, "Phantom valve")
+    classes = {role: n.GetClassName() for role, n in nodes.items()}
+    assert classes["medial"] == "vtkMRMLModelNode" and classes["annulus"] == "vtkMRMLMarkupsClosedCurveNode"
+    assert classes["measurements"] == "vtkMRMLTableNode" and classes["spectrum_chart"] == "vtkMRMLPlotChartNode"
+    medial = nodes["medial"]
+    t = slicer.util.arrayFromModelPointData(medial, "thickness")
+    assert np.allclose(t, model.surfaces()["medial"].point_data["thickness"])
+    assert medial.GetDisplayNode().GetActiveScalarName() == "thickness"
+    assert medial.GetDisplayNode().GetColorNodeID() == "vtkMRMLColorTableNodeFileViridis.txt"
+    curve = slicer.util.arrayFromMarkupsControlPoints(nodes["annulus"])
+    assert np.allclose(curve * [-1, -1, 1], model.partition.annulus)
+    table = nodes["measurements"].GetTable()
+    meas = model.measurements()
+    got = {table.GetValue(i, 0).ToString(): table.GetValue(i, 1).ToDouble() for i in range(table.GetNumberOfRows())}
+    assert got.keys() == meas.keys() and all(np.isclose(got[k], meas[k]) for k in meas)
+    assert table.GetValue(0, 2).ToString() == model.units(next(iter(meas)))
+    sh = slicer.vtkMRMLSubjectHierarchyNode.GetSubjectHierarchyNode(scene)
+    folder = sh.GetItemChildWithName(sh.GetSceneItemID(), "Phantom valve")
+    assert all(sh.GetItemParent(sh.GetItemByDataNode(n)) == folder for n in nodes.values())
+    # a second run updates the same nodes
+    n_nodes = scene.GetNumberOfNodes()
+    again = mrml.model_to_scene(scene, model, "Phantom valve", level=0.99)
+    assert scene.GetNumberOfNodes() == n_nodes
+    assert {r: n.GetID() for r, n in again.items()} == {r: n.GetID() for r, n in nodes.items()}
