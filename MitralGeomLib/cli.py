@@ -238,7 +238,12 @@ def _analyze_one(source: str, out_dir: str, settings_dict: dict) -> dict:
     from .model import Settings, analyze
     from .report import write_report
 
+    from threadpoolctl import threadpool_limits
+
     out = Path(out_dir)
+    # One thread per job: the workers are the parallelism (one per core), and threads of
+    # several jobs fighting for the same cores would only slow each other down.
+    limits = threadpool_limits(limits=1)
     try:
         model = analyze({"valve": clean_mesh(read_mesh(source))}, Settings.from_dict(settings_dict))
         model.save(out, overwrite=True, extra=lambda tmp: write_report(model, tmp))
@@ -248,6 +253,8 @@ def _analyze_one(source: str, out_dir: str, settings_dict: dict) -> dict:
         return {"input": source, "status": "failed", "result": "", "error": str(exc)}
     except Exception as exc:  # noqa: BLE001 - one broken input must not stop the others
         return {"input": source, "status": "failed", "result": "", "error": f"{type(exc).__name__}: {exc}"}
+    finally:
+        limits.restore_original_limits()
 
 
 def cmd_batch(args) -> int:

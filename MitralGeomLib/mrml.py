@@ -208,3 +208,76 @@ def model_to_scene(scene, model, folder_name: str = "Mitral valve", level=None) 
         chart.AddAndObservePlotSeriesNodeID(series.GetID())
     nodes["spectrum_table"], nodes["spectrum_chart"] = table, chart
     return nodes
+
+
+# ------------------------------------------------------------------ the model itself
+_MODEL_TEXT_NODE = "valve model data"
+
+
+def store_model(scene, model, folder_name: str = "Mitral valve"):
+    """Keep the whole model (its model.json and fields, base64) in a text node of the folder,
+    so that a saved and reloaded scene still holds it (see `model_from_scene`)."""
+    import base64
+    import json
+    import tempfile
+    from pathlib import Path
+
+    sh, folder = _folder(scene, folder_name)
+    with tempfile.TemporaryDirectory() as tmp:
+        target = Path(tmp) / "model"
+        model.save(target)
+        doc = {"model.json": (target / "model.json").read_text(),
+               "fields.npz": base64.b64encode((target / "fields.npz").read_bytes()).decode("ascii")}
+    node = _child_node_by_name(scene, sh, folder, "vtkMRMLTextNode", _MODEL_TEXT_NODE)
+    node.SetText(json.dumps(doc))
+    return node
+
+
+def model_from_scene(scene, folder_name: str = "Mitral valve"):
+    """The `ValveModel` stored in a result folder by `store_model`."""
+    import base64
+    import json
+    import tempfile
+    from pathlib import Path
+
+    import slicer
+
+    from .model import ValveModel
+
+    sh = slicer.vtkMRMLSubjectHierarchyNode.GetSubjectHierarchyNode(scene)
+    folder = sh.GetItemChildWithName(sh.GetSceneItemID(), folder_name)
+    if not folder:
+        raise InputError(f"no folder {folder_name!r} in the scene; analyse a valve first.")
+    for item in _children(sh, folder):
+        node = sh.GetItemDataNode(item)
+        if node is not None and node.IsA("vtkMRMLTextNode") and node.GetName() == _MODEL_TEXT_NODE:
+            doc = json.loads(node.GetText())
+            with tempfile.TemporaryDirectory() as tmp:
+                target = Path(tmp)
+                (target / "model.json").write_text(doc["model.json"])
+                (target / "fields.npz").write_bytes(base64.b64decode(doc["fields.npz"]))
+                return ValveModel.load(target)
+    raise InputError(f"folder {folder_name!r} holds no MitralGeom model data.")
+
+
+def labelmap_to_segmentation(scene, labelmap_node, names: dict | None = None, segmentation_node=None):
+    """A segmentation with one named segment per label of a label-map volume node.
+
+    ``names`` maps label values to segment names (default "label <value>").
+    """
+    import slicer
+
+    if labelmap_node is None or labelmap_node.GetImageData() is None:
+        raise InputError("the label-map volume has no image data.")
+    seg = segmentation_node or scene.AddNewNodeByClass("vtkMRMLSegmentationNode", labelmap_node.GetName() + " segments")
+    logic = slicer.vtkSlicerSegmentationsModuleLogic()
+    logic.SetMRMLScene(scene)
+    if not logic.ImportLabelmapToSegmentationNode(labelmap_node, seg):
+        raise InputError(f"could not import {labelmap_node.GetName()!r} as segments.")
+    segmentation = seg.GetSegmentation()
+    for i in range(segmentation.GetNumberOfSegments()):
+        segment = segmentation.GetNthSegment(i)
+        value = segment.GetLabelValue()
+        if names and value in names:
+            segment.SetName(names[value])
+    return seg

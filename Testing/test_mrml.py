@@ -78,3 +78,46 @@ def test_valve_model_into_one_folder_and_updated_in_place(scene):
     again = mrml.model_to_scene(scene, model, "Phantom valve", level=0.99)
     assert scene.GetNumberOfNodes() == n_nodes
     assert {r: n.GetID() for r, n in again.items()} == {r: n.GetID() for r, n in nodes.items()}
+
+
+def test_model_kept_in_scene_survives_save_and_reload(scene, tmp_path):
+    from MitralGeomLib import mrml
+
+    ph = mg.make_phantom(n_omega=100, n_s=16)
+    model = mg.analyze(ph.mesh, mg.Settings(K=6, L=12))
+    mrml.model_to_scene(scene, model, "Valve A")
+    mrml.store_model(scene, model, "Valve A")
+    scene.SetRootDirectory(str(tmp_path))
+    scene.SetURL(str(tmp_path / "valve.mrml"))
+    assert scene.Commit()
+    reloaded = slicer.vtkMRMLScene()
+    app = slicer.vtkSlicerApplicationLogic()
+    app.SetMRMLScene(reloaded)
+    shl = slicer.vtkSlicerSubjectHierarchyModuleLogic()
+    shl.SetMRMLScene(reloaded)
+    reloaded.SetURL(str(tmp_path / "valve.mrml"))
+    assert reloaded.Connect()
+    back = mrml.model_from_scene(reloaded, "Valve A")
+    assert np.array_equal(back.atrial.coefficients, model.atrial.coefficients)
+    assert back.measurements() == model.measurements()
+    with pytest.raises(mg.InputError, match="no folder"):
+        mrml.model_from_scene(reloaded, "Valve B")
+
+
+def test_labelmap_to_named_segments(scene):
+    import SimpleITK as sitk
+
+    from MitralGeomLib import mrml
+
+    lm = sitk.ReadImage(str(mg.sample_data_path("mvtool_3dtee/008_00_gt.nii.gz")))
+    node = scene.AddNewNodeByClass("vtkMRMLLabelMapVolumeNode", "mvtool")
+    arr = sitk.GetArrayFromImage(lm).astype(np.int16)
+    slicer.util.updateVolumeFromArray(node, arr)
+    node.SetSpacing(lm.GetSpacing())
+    seg = mrml.labelmap_to_segmentation(scene, node, {1: "annulus", 2: "anterior leaflet", 3: "posterior leaflet"})
+    s = seg.GetSegmentation()
+    assert sorted(s.GetNthSegment(i).GetName() for i in range(s.GetNumberOfSegments())) == \
+        ["annulus", "anterior leaflet", "posterior leaflet"]
+    mesh = mrml.mesh_from_segment(seg, mrml.segment_id_by_name(seg, "posterior leaflet"))
+    assert mesh.n_faces > 1000
+    assert abs(mesh.signed_volume()) > 0.5 * (arr == 3).sum() * 0.125
