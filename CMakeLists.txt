@@ -20,6 +20,7 @@ include(${Slicer_USE_FILE})
 #-----------------------------------------------------------------------------
 # Extension modules
 add_subdirectory(MitralGeomLib)
+add_subdirectory(MitralGeom)
 ## NEXT_MODULE
 
 #-----------------------------------------------------------------------------
