@@ -106,6 +106,9 @@ class MitralGeomParameterNode:
     resultName: str = "Mitral valve"
     level: Annotated[float, WithinRange(0.5, 1.0)] = 1.0
     exportFormat: str = "abaqus"
+    populationFolders: str = ""
+    mode: Annotated[int, WithinRange(0, 20)] = 0
+    modeSd: Annotated[float, WithinRange(-3.0, 3.0)] = 2.0
 
 
 #
@@ -138,6 +141,8 @@ class MitralGeomWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.ui.applyLevelButton.connect("clicked(bool)", self.onApplyLevel)
         self.ui.exportButton.connect("clicked(bool)", self.onExport)
         self.ui.inputSegmentationSelector.connect("currentNodeChanged(vtkMRMLNode*)", self.onSegmentationChanged)
+        self.ui.computeMeanButton.connect("clicked(bool)", self.onComputeMean)
+        self.ui.showModeButton.connect("clicked(bool)", self.onShowMode)
 
         self.addObserver(slicer.mrmlScene, slicer.mrmlScene.StartCloseEvent, self.onSceneStartClose)
         self.addObserver(slicer.mrmlScene, slicer.mrmlScene.EndCloseEvent, self.onSceneEndClose)
@@ -258,6 +263,26 @@ class MitralGeomWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
             files = self.logic.export(p.resultName, self.ui.exportDirectoryButton.directory, p.exportFormat,
                                       p.level if p.level < 1.0 else None)
             self.ui.statusLabel.text = f"Wrote {len(files)} file(s) to {self.ui.exportDirectoryButton.directory}"
+
+
+    def onComputeMean(self) -> None:
+        p = self._parameterNode
+        if not ensureDependencies():
+            return
+        with slicer.util.tryWithErrorDisplay("Could not compute the population mean.", waitCursor=True):
+            folders = [f.strip() for f in p.populationFolders.split(",") if f.strip()]
+            directory = self.ui.populationDirectoryButton.directory
+            directories = [os.path.join(directory, d) for d in sorted(os.listdir(directory))
+                           if os.path.isfile(os.path.join(directory, d, "model.json"))] if directory else []
+            pop = self.logic.computePopulation(folders, directories)
+            self.ui.modeSpinBox.maximum = max(0, len(pop.modes) - 1)
+            self.ui.statusLabel.text = (f"Mean of {len(pop.valves)} valves; mode 1 explains "
+                                        f"{100 * pop.explained_variance_ratio[0]:.0f}% of the variance.")
+
+    def onShowMode(self) -> None:
+        p = self._parameterNode
+        with slicer.util.tryWithErrorDisplay("Could not show the mode.", waitCursor=True):
+            self.logic.showMode(p.mode, p.modeSd)
 
 
 #
@@ -383,6 +408,29 @@ class MitralGeomLogic(ScriptedLoadableModuleLogic):
 
         model = mrml.model_from_scene(slicer.mrmlScene, resultName)
         return mrml.model_to_scene(slicer.mrmlScene, model, resultName, level=None if level >= 1.0 else level)
+
+    def computePopulation(self, folderNames=(), resultDirectories=(), meanName: str = "Population mean"):
+        """Mean valve and modes of analysed valves: result folders in the scene and/or result
+        directories written by ``mitralgeom analyze``; the mean goes into its own folder."""
+        from MitralGeomLib import mrml
+        from MitralGeomLib.model import ValveModel
+        from MitralGeomLib.population import analyze_population
+
+        models = {name: mrml.model_from_scene(slicer.mrmlScene, name) for name in folderNames}
+        models.update({os.path.basename(os.path.normpath(d)): ValveModel.load(d) for d in resultDirectories})
+        self.population = analyze_population(models)
+        mrml.model_to_scene(slicer.mrmlScene, self.population.mean, meanName)
+        mrml.store_model(slicer.mrmlScene, self.population.mean, meanName)
+        return self.population
+
+    def showMode(self, mode: int, standardDeviations: float, name: str = "Population mode"):
+        """The valve at mean + k SD along a mode, in its own folder (updated in place)."""
+        from MitralGeomLib import mrml
+
+        population = getattr(self, "population", None)
+        if population is None:
+            raise ValueError("Compute the population mean first.")
+        return mrml.model_to_scene(slicer.mrmlScene, population.model_along_mode(mode, standardDeviations), name)
 
     def export(self, resultName: str, directory: str, fmt: str = "abaqus", level=None) -> list:
         from MitralGeomLib import mrml

@@ -121,3 +121,23 @@ def test_labelmap_to_named_segments(scene):
     mesh = mrml.mesh_from_segment(seg, mrml.segment_id_by_name(seg, "posterior leaflet"))
     assert mesh.n_faces > 1000
     assert abs(mesh.signed_volume()) > 0.5 * (arr == 3).sum() * 0.125
+
+
+def test_population_from_scene_folders(scene):
+    from MitralGeomLib import mrml
+    from MitralGeomLib.population import analyze_population
+
+    for i, thick in enumerate((0.9, 1.3)):
+        ph = mg.make_phantom(n_omega=100, n_s=16, transform="random", seed=i,
+                             shape=mg.PhantomShape(thickness_mean=thick))
+        model = mg.analyze(ph.mesh, mg.Settings(K=6, L=12))
+        mrml.model_to_scene(scene, model, f"Valve {i}")
+        mrml.store_model(scene, model, f"Valve {i}")
+    models = {n: mrml.model_from_scene(scene, n) for n in ("Valve 0", "Valve 1")}
+    pop = analyze_population(models)
+    nodes = mrml.model_to_scene(scene, pop.mean, "Population mean")
+    t = slicer.util.arrayFromModelPointData(nodes["medial"], "thickness")
+    both = [m.measurements()["Mean thickness"] for m in models.values()]
+    assert abs(np.median(t) - np.mean(both)) < 0.1
+    along = mrml.model_to_scene(scene, pop.model_along_mode(0, 2.0), "Population mode")
+    assert along["medial"].GetPolyData().GetNumberOfPoints() == nodes["medial"].GetPolyData().GetNumberOfPoints()
