@@ -15,6 +15,15 @@ def phantom():
 
 
 @pytest.fixture(scope="session")
+def clean_model():
+    """The default phantom and its analysis with default settings (shared by several suites)."""
+    import MitralGeomLib as mg
+
+    ph = mg.make_phantom()
+    return ph, mg.analyze(ph.mesh)
+
+
+@pytest.fixture(scope="session")
 def shared_data():
     if not SHARED_DATA.is_dir():
         pytest.skip(f"real valve data not found at {SHARED_DATA}")

@@ -34,14 +34,8 @@ def truth_thickness_and_medial_error(model, ph, s_range=(0.05, 0.95)):
     return np.sqrt(np.mean(t_err ** 2)), np.sqrt(np.mean(m_err ** 2))
 
 
-@pytest.fixture(scope="module")
-def clean():
-    ph = mg.make_phantom()
-    return ph, analyze(ph.mesh)
-
-
-def test_thickness_and_medial_match_truth(clean):
-    ph, model = clean
+def test_thickness_and_medial_match_truth(clean_model):
+    ph, model = clean_model
     t_rms, m_rms = truth_thickness_and_medial_error(model, ph)
     assert t_rms < 0.03 and m_rms < 0.03
     med = model.surfaces()["medial"]
@@ -57,8 +51,8 @@ def test_thickness_after_motion_and_with_noise(options, limit):
     assert t_rms < limit and m_rms < limit
 
 
-def test_two_leaflets_agree_with_the_whole(clean):
-    ph, whole = clean
+def test_two_leaflets_agree_with_the_whole(clean_model):
+    ph, whole = clean_model
     a = mg.make_phantom(leaflet="anterior")
     p = mg.make_phantom(leaflet="posterior")
     two = analyze({"anterior": a.mesh, "posterior": p.mesh})
@@ -121,8 +115,8 @@ def test_attribute_from_a_second_mesh_and_vector_components():
         analyze(ph.mesh, Settings(K=4, L=8), point_data_attributes=["strain"], attribute_mesh=other)
 
 
-def test_save_load_round_trip_is_exact(clean, tmp_path):
-    _, model = clean
+def test_save_load_round_trip_is_exact(clean_model, tmp_path):
+    _, model = clean_model
     model.save(tmp_path / "r")
     back = ValveModel.load(tmp_path / "r")
     a, b = model.surfaces(), back.surfaces()
@@ -139,8 +133,8 @@ def test_save_load_round_trip_is_exact(clean, tmp_path):
     model.save(tmp_path / "r", overwrite=True)
 
 
-def test_exports_parse_back(clean, tmp_path):
-    _, model = clean
+def test_exports_parse_back(clean_model, tmp_path):
+    _, model = clean_model
     med = model.surfaces()["medial"]
     inp = export_model(model, tmp_path, "abaqus")[0].read_text().splitlines()
     sec = {}

@@ -120,12 +120,6 @@ def surface_error(model, ph, side, level=None, s_range=(0.1, 0.9)):
     return err[inner]
 
 
-@pytest.fixture(scope="module")
-def clean_model():
-    ph = mg.make_phantom()
-    return ph, analyze(ph.mesh)
-
-
 def test_reconstruction_matches_truth_surfaces(clean_model):
     ph, model = clean_model
     for side in ("atrial", "ventricular"):
