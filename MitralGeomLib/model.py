@@ -20,8 +20,8 @@ import numpy as np
 
 from ._version import __version__
 from .errors import InputError, MitralGeomError, StageError
-from .measures import UNITS, partition_measurements, polyline_length
-from .mesh import Mesh, clean_mesh
+from .measures import UNITS, partition_measurements
+from .mesh import Mesh
 from .partition import Partition, partition
 from .reconstruct import band_solid, counts_for_edge, side_surface
 from .spectral import (Boundary, SpectralField, SpectralSettings, deviation_samples, fit_field,

@@ -131,7 +131,7 @@ def _chain_edges(edges: np.ndarray) -> list[np.ndarray]:
         if all(tuple(sorted((start, n))) in used for n in nbrs[start]):
             continue
         path = [start]
-        cur, prev = start, None
+        cur = start
         while True:
             nxt = None
             for n in nbrs[cur]:
@@ -143,7 +143,7 @@ def _chain_edges(edges: np.ndarray) -> list[np.ndarray]:
             if nxt is None or nxt == start:
                 break
             path.append(nxt)
-            prev, cur = cur, nxt
+            cur = nxt
         if len(path) > 1:
             loops.append(np.asarray(path, np.int64))
     return loops

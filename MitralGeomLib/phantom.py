@@ -16,7 +16,7 @@ with a truth label per triangle (0 atrial, 1 ventricular, 2 rim cap, 3 fragment)
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -218,8 +218,6 @@ def make_phantom(n_omega: int = 240, n_s: int = 40, n_cap: int = 8, *,
         omega_range = (float(leaflet[0]), float(leaflet[1]))
         if not -np.pi <= omega_range[0] < omega_range[1] <= np.pi:
             raise InputError(f"leaflet omega interval must lie in [-pi, pi] and be increasing, got {omega_range}.")
-    full = leaflet is None
-
     truth = PhantomTruth(shape, sq, np.eye(3), np.zeros(3), omega_range,
                          np.empty(0), np.empty(0), np.empty(0, np.int8), noise_mm)
     solid = band_solid(sq, truth.atrial_deviation, truth.ventricular_deviation, truth.eta_annulus,

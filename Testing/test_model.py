@@ -1,10 +1,8 @@
 import json
-import os
 import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
 
 import MitralGeomLib as mg
 from MitralGeomLib.cli import main

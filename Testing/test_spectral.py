@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 import MitralGeomLib as mg
-from MitralGeomLib.model import Settings, analyze
+from MitralGeomLib.model import analyze
 from MitralGeomLib.reconstruct import side_surface
 from MitralGeomLib.spectral import (Boundary, SpectralField, SpectralSettings, deviation_samples,
                                     fit_field)
