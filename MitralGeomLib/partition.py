@@ -237,7 +237,7 @@ def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_p
     labels[valid & (dots > 0)] = VENTRICULAR
     labels[valid & (dots <= 0)] = ATRIAL
     uncertain = valid & (np.abs(dots) < rim_cos)
-    labels, left = _majority_fill(adj, labels, uncertain)
+    labels, _ = _majority_fill(adj, labels, uncertain)
     labels = _keep_one_region_per_side(adj, labels, areas, valid)
     labels[~valid] = UNASSIGNED
 

@@ -442,7 +442,8 @@ class FitReport:
         return dict(self.__dict__)
 
 
-def _axis_rotation(axis: np.ndarray, about: int, angle: float) -> np.ndarray:
+def _axis_rotation(about: int, angle: float) -> np.ndarray:
+    """Rotation by ``angle`` about the x (0) or y (1) axis."""
     c, s = np.cos(angle), np.sin(angle)
     if about == 0:
         return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
@@ -450,6 +451,7 @@ def _axis_rotation(axis: np.ndarray, about: int, angle: float) -> np.ndarray:
 
 
 def _d_axis_rotation(about: int, angle: float) -> np.ndarray:
+    """Derivative of `_axis_rotation` with respect to the angle."""
     c, s = np.cos(angle), np.sin(angle)
     if about == 0:
         return np.array([[0, 0, 0], [0, -s, -c], [0, c, -s]])
@@ -481,7 +483,7 @@ class _Model:
         return a1, a2, a3, e1, e2, theta, centre, alpha, beta
 
     def tilt(self, alpha, beta):
-        return self.base @ _axis_rotation(None, 0, alpha) @ _axis_rotation(None, 1, beta)
+        return self.base @ _axis_rotation(0, alpha) @ _axis_rotation(1, beta)
 
     def superquadric(self, p) -> Superquadric:
         a1, a2, a3, e1, e2, theta, centre, alpha, beta = self.unpack(p)
@@ -489,7 +491,7 @@ class _Model:
 
     def residuals(self, p, X, sqrt_w, jac: bool = False):
         a1, a2, a3, e1, e2, theta, centre, alpha, beta = self.unpack(p)
-        rx, ry = _axis_rotation(None, 0, alpha), _axis_rotation(None, 1, beta)
+        rx, ry = _axis_rotation(0, alpha), _axis_rotation(1, beta)
         rz = rotation_z(theta)
         M = self.base @ rx @ ry @ rz
         q = X - centre

@@ -27,13 +27,11 @@ print(f"phantom: {len(X)} vertices")
 
 ours = lambda: fit(X, w, mode="free")  # noqa: E731
 sq, rep = ours()
-# Baseline: the same objective and start (the pose our multi-start picked), plain TRF with a
+# Baseline: the same objective, started in the pose our multi-start picked with the sizes
+# and exponents moved 5% off our optimum (it has no multi-start of its own), plain TRF with a
 # 2-point finite-difference Jacobian on all points and scipy's default tolerances.
 model = _Model("free", "thesis", sq.tilt)
 p_ours = np.array([sq.a1, sq.a2, sq.a3, sq.e1, sq.e2, sq.theta, *sq.center, 0.0, 0.0])
-sub, _ = fit(X, w, mode="free", polish=False)
-p0 = np.array([sub.a1, sub.a2, sub.a3, sub.e1, sub.e2, sub.theta, *sub.center, 0.0, 0.0])
-p0[:6] = np.array([sub.a1, sub.a2, sub.a3, sub.e1, sub.e2, sub.theta])
 sw = np.sqrt(w / w.mean())
 lo, hi = model.bounds(20.0)
 
