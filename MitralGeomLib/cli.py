@@ -119,13 +119,7 @@ def _surfaces_from_image(args) -> dict:
 
     if args.image.lower().endswith(".seg.nrrd"):
         lm = imaging.read_segmentation(args.image, args.segment or None)
-        progress = _progress_bar("surfaces")
-        out = {}
-        for i, (name, value) in enumerate(lm.labels.items()):
-            progress(i / len(lm.labels), name)
-            out[name] = imaging.label_surfaces(lm.image, {name: value})[name]
-        progress(1.0, "done")
-        return out
+        return imaging.label_surfaces(lm, progress=_progress_bar("surfaces"))
     image = imaging.read_image(args.image, _parse_triple(args.spacing, "--spacing") if args.spacing else None)
     if args.crop_mm:
         lo_hi = _parse_triple(args.crop_mm[0], "--crop-mm"), _parse_triple(args.crop_mm[1], "--crop-mm")
@@ -133,13 +127,7 @@ def _surfaces_from_image(args) -> dict:
     if args.label:
         names = dict(zip(args.label, args.label_name or [])) if args.label_name else {}
         table = {names.get(v, f"label_{v}"): v for v in args.label}
-        progress = _progress_bar("surfaces")
-        out = {}
-        for i, (name, value) in enumerate(table.items()):
-            progress(i / len(table), name)
-            out[name] = imaging.label_surfaces(image, {name: value})[name]
-        progress(1.0, "done")
-        return out
+        return imaging.label_surfaces(image, table, progress=_progress_bar("surfaces"))
     res = imaging.segment(image, args.lower, args.upper, args.auto, args.median, args.time_step,
                           args.iterations, args.opening_mm, args.closing_mm,
                           _parse_triple(args.seed, "--seed") if args.seed else None, args.fill_holes,

@@ -381,7 +381,8 @@ def label_surface(label_map, label: int, **kwargs) -> Mesh:
     return mask_surface(mask, **kwargs)
 
 
-def label_surfaces(label_map, labels: dict | None = None, largest_piece: bool = True, **kwargs) -> dict:
+def label_surfaces(label_map, labels: dict | None = None, largest_piece: bool = True, progress=None,
+                   **kwargs) -> dict:
     """One surface per label: {name: Mesh} from a label map and a {name: value} table.
 
     Without a table every nonzero label gets the name "label_<value>". With
@@ -397,7 +398,11 @@ def label_surfaces(label_map, labels: dict | None = None, largest_piece: bool = 
         values = np.unique(sitk.GetArrayViewFromImage(label_map))
         labels = {f"label_{int(v)}": int(v) for v in values if v != 0}
     out = {}
-    for name, value in labels.items():
+    for i, (name, value) in enumerate(labels.items()):
+        if progress:
+            progress(i / len(labels), name)
         mesh = label_surface(label_map, value, **kwargs)
         out[name] = mesh.split_components()[0] if largest_piece else mesh
+    if progress:
+        progress(1.0, "done")
     return out

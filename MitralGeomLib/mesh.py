@@ -25,6 +25,50 @@ MESH_EXTENSIONS = (".vtk", ".vtp", ".stl", ".ply", ".obj")
 
 
 @dataclass
+class HalfEdges:
+    """The triangles' half-edges sorted by undirected edge: the one pairing that edges,
+    adjacency, boundaries, orientation and rims are all read from.
+
+    Half-edge ``h`` runs ``directed[h]`` and belongs to triangle ``h // 3``; ``pair_a[i]`` and
+    ``pair_b[i]`` are half-edges of the same edge (consecutive in sorted order, so an edge
+    with three triangles gives two pairs).
+    """
+
+    directed: np.ndarray  # (3M, 2)
+    order: np.ndarray  # (3M,) half-edges sorted by undirected edge key
+    sorted_keys: np.ndarray  # (3M,) those keys
+    pair_a: np.ndarray
+    pair_b: np.ndarray
+    n_points: int
+
+    @classmethod
+    def of(cls, faces: np.ndarray, n_points: int) -> "HalfEdges":
+        directed = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+        und = np.sort(directed, axis=1)
+        key = und[:, 0] * np.int64(max(n_points, 1)) + und[:, 1]
+        order = np.argsort(key, kind="stable")
+        ks = key[order]
+        same = np.flatnonzero(ks[1:] == ks[:-1])
+        return cls(directed, order, ks, order[same], order[same + 1], int(n_points))
+
+    def edge_counts(self) -> tuple[np.ndarray, np.ndarray]:
+        """(E, 2) unique sorted edges and how many half-edges use each."""
+        ks = self.sorted_keys
+        starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]]) if len(ks) else np.zeros(0, np.int64)
+        counts = np.diff(np.r_[starts, len(ks)])
+        keys = ks[starts]
+        n = np.int64(max(self.n_points, 1))
+        return np.stack([keys // n, keys % n], 1), counts
+
+    def use_count(self) -> np.ndarray:
+        """(3M,) how many half-edges share each half-edge's edge."""
+        _, counts = self.edge_counts()
+        out = np.empty(len(self.order), np.int64)
+        out[self.order] = np.repeat(counts, counts)
+        return out
+
+
+@dataclass
 class Mesh:
     """A triangle surface.
 
@@ -132,10 +176,10 @@ class Mesh:
         edges : (E, 2) int64, sorted vertex pairs
         counts : (E,) int64
         """
-        e = np.sort(self.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-        n = np.int64(max(self.n_points, 1))
-        keys, counts = np.unique(e[:, 0] * n + e[:, 1], return_counts=True)  # 1-D keys: fast
-        return np.stack([keys // n, keys % n], 1), counts
+        return self.half_edges().edge_counts()
+
+    def half_edges(self) -> HalfEdges:
+        return HalfEdges.of(self.faces, self.n_points)
 
     def euler_characteristic(self) -> int:
         """V - E + F over the vertices that triangles use."""
@@ -170,17 +214,11 @@ class Mesh:
                             f"{n_comp} pieces; split it with split_components() first.")
         return (2 - self.euler_characteristic()) // 2
 
-    def face_adjacency(self) -> sparse.csr_matrix:
+    def face_adjacency(self, half_edges: HalfEdges | None = None) -> sparse.csr_matrix:
         """Sparse (M, M) matrix linking triangles that share an edge."""
         m = self.n_faces
-        e = np.sort(self.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-        face_of = np.repeat(np.arange(m), 3)
-        key = e[:, 0] * np.int64(self.n_points) + e[:, 1]
-        order = np.argsort(key, kind="stable")
-        key_sorted = key[order]
-        same = key_sorted[1:] == key_sorted[:-1]
-        a = face_of[order[:-1][same]]
-        b = face_of[order[1:][same]]
+        he = self.half_edges() if half_edges is None else half_edges
+        a, b = he.pair_a // 3, he.pair_b // 3
         data = np.ones(2 * len(a), dtype=np.int8)
         return sparse.csr_matrix((data, (np.r_[a, b], np.r_[b, a])), shape=(m, m))
 
@@ -225,12 +263,8 @@ class Mesh:
         the triangles' edges. Where a vertex touches several boundary loops (a pinch) the
         chaining picks one continuation; such vertices are rare in clean meshes.
         """
-        f = self.faces
-        directed = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-        und = np.sort(directed, axis=1)
-        key = und[:, 0] * np.int64(self.n_points) + und[:, 1]
-        _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
-        boundary = directed[counts[inv] == 1]
+        he = self.half_edges()
+        boundary = he.directed[he.use_count() == 1]
         if len(boundary) == 0:
             return []
         nxt = {}
@@ -282,6 +316,21 @@ class Mesh:
                                 f"triangles), e.g. at {where} mm; separate the touching "
                                 "surfaces or remesh (e.g. re-export the segment as a surface).")
         return self
+
+
+def join_meshes(meshes) -> Mesh:
+    """One mesh of several (vertices renumbered); point arrays all of them carry are kept."""
+    offset = 0
+    pts, faces = [], []
+    keys = set.intersection(*[set(m.point_data) for m in meshes]) if meshes else set()
+    pdata = {k: [] for k in keys}
+    for m in meshes:
+        pts.append(m.points)
+        faces.append(m.faces + offset)
+        offset += m.n_points
+        for k in keys:
+            pdata[k].append(m.point_data[k])
+    return Mesh(np.vstack(pts), np.vstack(faces), {k: np.concatenate(v) for k, v in pdata.items()})
 
 
 # ---------------------------------------------------------------- cleaning
@@ -349,13 +398,8 @@ def orient_consistently(mesh: Mesh) -> Mesh:
     m = len(faces)
     if m == 0:
         return mesh.copy()
-    directed = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    und = np.sort(directed, axis=1)
-    key = und[:, 0] * np.int64(mesh.n_points) + und[:, 1]
-    order = np.argsort(key, kind="stable")
-    ks = key[order]
-    same = np.flatnonzero(ks[1:] == ks[:-1])
-    ha, hb = order[same], order[same + 1]  # half-edge pairs sharing an edge
+    he = HalfEdges.of(faces, mesh.n_points)
+    directed, ha, hb = he.directed, he.pair_a, he.pair_b
     fa, fb = ha // 3, hb // 3
     # Two neighbours agree when they traverse the shared edge in opposite directions.
     disagree = directed[ha, 0] == directed[hb, 0]

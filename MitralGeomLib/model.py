@@ -21,7 +21,7 @@ import numpy as np
 from ._version import __version__
 from .errors import InputError, MitralGeomError, StageError
 from .measures import UNITS, partition_measurements
-from .mesh import Mesh
+from .mesh import Mesh, join_meshes
 from .partition import Partition, partition
 from .reconstruct import band_solid, counts_for_edge, side_surface
 from .spectral import (Boundary, SpectralField, SpectralSettings, deviation_samples, fit_field,
@@ -189,7 +189,7 @@ class ValveModel:
             return next(iter(per.values()))
         out = {}
         for side in ("atrial", "ventricular", "medial"):
-            out[side] = _join([per[n][side] for n in per])
+            out[side] = join_meshes([per[n][side] for n in per])
             for n in per:
                 out[f"{n}/{side}"] = per[n][side]
         return out
@@ -202,7 +202,7 @@ class ValveModel:
             fa, fv = _level(leaf.atrial, level), _level(leaf.ventricular, level)
             parts.append(band_solid(self.superquadric, fa.evaluate, fv.evaluate, leaf.annulus, leaf.free_edge,
                                     leaf.omega_range, n_s, n_omega).mesh)
-        return _join(parts)
+        return join_meshes(parts)
 
     # -------------------------------------------------------- measurements
     def measurements(self) -> dict:
@@ -322,20 +322,6 @@ def _jsonable(obj):
     if isinstance(obj, (np.floating, np.integer, np.bool_)):
         return obj.item()
     return obj
-
-
-def _join(meshes) -> Mesh:
-    offset = 0
-    pts, faces = [], []
-    keys = set.intersection(*[set(m.point_data) for m in meshes]) if meshes else set()
-    pdata = {k: [] for k in keys}
-    for m in meshes:
-        pts.append(m.points)
-        faces.append(m.faces + offset)
-        offset += m.n_points
-        for k in keys:
-            pdata[k].append(m.point_data[k])
-    return Mesh(np.vstack(pts), np.vstack(faces), {k: np.concatenate(v) for k, v in pdata.items()})
 
 
 def thickness(sq: Superquadric, atrial: SpectralField, ventricular: SpectralField, eta, omega) -> np.ndarray:

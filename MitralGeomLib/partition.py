@@ -196,7 +196,8 @@ def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_p
     """
     mesh.validate()
     m = mesh.n_faces
-    adj = mesh.face_adjacency()
+    half_edges = mesh.half_edges()
+    adj = mesh.face_adjacency(half_edges)
     comp = mesh.face_components(adj)
     areas = mesh.face_areas()
     comp_area = np.bincount(comp, weights=areas)
@@ -214,7 +215,7 @@ def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_p
     face_normals = np.divide(cross, twice_area[:, None], out=np.zeros_like(cross), where=twice_area[:, None] > 0)
     dots = np.einsum("ij,ij->i", face_normals, n_sq)
     valid_mesh = mesh if valid.all() else mesh.submesh(valid)[0]
-    edges, edge_use = valid_mesh.edges()
+    edges, edge_use = (half_edges if valid.all() else valid_mesh.half_edges()).edge_counts()
     closed = bool(np.all(edge_use == 2))
     loops = [] if closed else valid_mesh.boundary_loops()
     used = int(np.count_nonzero(np.bincount(valid_mesh.faces.ravel(), minlength=valid_mesh.n_points)))
@@ -254,16 +255,9 @@ def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_p
                                               ("unassigned", UNASSIGNED))}
 
     # ---- rims: A/V interface edges and boundary loops
-    f = mesh.faces
-    e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    owner = np.repeat(np.arange(m), 3)
-    key = e[:, 0] * np.int64(mesh.n_points) + e[:, 1]
-    order = np.argsort(key, kind="stable")
-    ks = key[order]
-    pair = np.flatnonzero(ks[1:] == ks[:-1])
-    fa, fb = owner[order[pair]], owner[order[pair + 1]]
+    fa, fb = half_edges.pair_a // 3, half_edges.pair_b // 3
     interface = (labels[fa] != labels[fb]) & (labels[fa] != UNASSIGNED) & (labels[fb] != UNASSIGNED)
-    rim_edges = e[order[pair[interface]]]
+    rim_edges = np.sort(half_edges.directed[half_edges.pair_a[interface]], axis=1)
     rim_loops = _chain_edges(rim_edges)
     needed = np.unique(np.concatenate([mesh.faces[sample].ravel()] + [l for l in rim_loops]
 ))

@@ -21,7 +21,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .errors import InputError
-from .mesh import Mesh
+from .mesh import Mesh, join_meshes
 from .reconstruct import _cap_frame, band_solid
 from .superquadric import Superquadric, grid_faces
 
@@ -227,15 +227,9 @@ def make_phantom(n_omega: int = 240, n_s: int = 40, n_cap: int = 8, *,
 
     if fragments:
         frag_meshes = [_fragment(sq, truth, rng, omega_range) for _ in range(fragments)]
-        offset = mesh.n_points
-        all_pts, all_faces = [mesh.points], [mesh.faces]
-        for fm in frag_meshes:
-            all_pts.append(fm.points)
-            all_faces.append(fm.faces + offset)
-            offset += fm.n_points
-        n_frag_pts = offset - mesh.n_points
+        n_frag_pts = sum(fm.n_points for fm in frag_meshes)
         n_frag_faces = sum(fm.n_faces for fm in frag_meshes)
-        mesh = Mesh(np.concatenate(all_pts), np.concatenate(all_faces))
+        mesh = join_meshes([mesh] + frag_meshes)
         labels = np.concatenate([labels, np.full(n_frag_faces, FRAGMENT, np.int8)])
         v_eta = np.concatenate([v_eta, np.full(n_frag_pts, np.nan)])
         v_omega = np.concatenate([v_omega, np.full(n_frag_pts, np.nan)])
