@@ -248,7 +248,9 @@ class Mesh:
         """
         face_mask = np.asarray(face_mask)
         faces = self.faces[face_mask]
-        used = np.unique(faces)
+        is_used = np.zeros(self.n_points, bool)
+        is_used[faces.ravel()] = True
+        used = np.flatnonzero(is_used)  # sorted, as np.unique would give, without the sort
         remap = np.full(self.n_points, -1, dtype=np.int64)
         remap[used] = np.arange(len(used))
         sub = Mesh(self.points[used], remap[faces],
@@ -291,11 +293,11 @@ class Mesh:
         return loops
 
     # ------------------------------------------------------------ validation
-    def validate(self, require_manifold: bool = True) -> "Mesh":
+    def validate(self, require_manifold: bool = True, half_edges: HalfEdges | None = None) -> "Mesh":
         """Check the mesh can be analysed; returns self, or raises `MeshError`.
 
         Checks: not empty, finite coordinates, indices in range and, optionally, that no
-        edge is shared by more than two triangles.
+        edge is shared by more than two triangles (pass ``half_edges`` when at hand).
         """
         if self.n_points == 0 or self.n_faces == 0:
             raise MeshError(f"the mesh is empty ({self.n_points} points, {self.n_faces} "
@@ -309,7 +311,8 @@ class Mesh:
             raise MeshError(f"triangle indices range over [{self.faces.min()}, "
                             f"{self.faces.max()}] but there are {self.n_points} points.")
         if require_manifold:
-            nm = self.non_manifold_edges()
+            edges, counts = (half_edges or self.half_edges()).edge_counts()
+            nm = edges[counts > 2]
             if len(nm):
                 where = self.points[nm[:5]].mean(axis=1).round(2).tolist()
                 raise MeshError(f"{len(nm)} non-manifold edge(s) (shared by more than two "

@@ -194,35 +194,41 @@ def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_p
     MeshError
         For inputs that are none of the supported kinds, with the figures behind it.
     """
-    mesh.validate()
-    m = mesh.n_faces
     half_edges = mesh.half_edges()
+    mesh.validate(half_edges=half_edges)
+    m = mesh.n_faces
     adj = mesh.face_adjacency(half_edges)
     comp = mesh.face_components(adj)
-    areas = mesh.face_areas()
+    cross = mesh._face_cross()
+    twice_area = np.linalg.norm(cross, axis=1)
+    areas = 0.5 * twice_area
     comp_area = np.bincount(comp, weights=areas)
     main_area = comp_area.max()
     valid = comp_area[comp] >= fragment_area_fraction * main_area
     report: dict = {"triangles": int(m), "pieces": int(len(comp_area)),
                     "fragment_triangles": int((~valid).sum())}
 
-    # Only the superquadric normal at the foot is needed here: a looser tolerance (1e-6 of
-    # the size, ~20 nm) halves the projection's iterations.
-    pr = sq.project(mesh.face_centroids(), tol=1e-6)
-    n_sq = sq.normal(pr.eta, pr.omega)
-    cross = mesh._face_cross()
-    twice_area = np.linalg.norm(cross, axis=1)
+    # The superquadric normal at a triangle's foot is taken as the mean of its vertices'
+    # foot normals: a closed mesh has half as many vertices as triangles, the vertices'
+    # (eta, omega) are needed later anyway, and the sign test only needs the direction.
+    # A loose tolerance (1e-6 of the size, ~20 nm) halves the projection's iterations.
+    vertex_foot = sq.project(mesh.points, tol=1e-6)
+    vertex_eta, vertex_omega = vertex_foot.eta, vertex_foot.omega
+    vertex_n_sq = sq.normal(vertex_eta, vertex_omega)
+    n_sq = vertex_n_sq[mesh.faces[:, 0]] + vertex_n_sq[mesh.faces[:, 1]] + vertex_n_sq[mesh.faces[:, 2]]
     face_normals = np.divide(cross, twice_area[:, None], out=np.zeros_like(cross), where=twice_area[:, None] > 0)
-    dots = np.einsum("ij,ij->i", face_normals, n_sq)
-    valid_mesh = mesh if valid.all() else mesh.submesh(valid)[0]
+    dots = np.einsum("ij,ij->i", face_normals, n_sq) / np.maximum(np.linalg.norm(n_sq, axis=1), 1e-12)
+    face_omega = vertex_omega[mesh.faces[:, 0]]
+    valid_mesh, valid_map = (mesh, None) if valid.all() else mesh.submesh(valid)
     edges, edge_use = (half_edges if valid.all() else valid_mesh.half_edges()).edge_counts()
     closed = bool(np.all(edge_use == 2))
-    loops = [] if closed else valid_mesh.boundary_loops()
+    # boundary loops, numbered as the input's vertices
+    loops = [] if closed else [l if valid_map is None else valid_map[l] for l in valid_mesh.boundary_loops()]
     used = int(np.count_nonzero(np.bincount(valid_mesh.faces.ravel(), minlength=valid_mesh.n_points)))
     chi = used - len(edges) + valid_mesh.n_faces
     n_pieces = int(np.count_nonzero(comp_area >= fragment_area_fraction * main_area))
     # omega coverage of the valid triangles
-    w_valid = pr.omega[valid]
+    w_valid = face_omega[valid]
     hist = np.histogram(w_valid, bins=72, range=(-np.pi, np.pi), weights=areas[valid])[0]
     coverage = float(np.mean(hist > 0.02 * hist.mean()))
     frac_pos = float(np.sum(areas[valid][dots[valid] > 0]) / areas[valid].sum())
@@ -232,7 +238,8 @@ def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_p
 
     # ---- single-sheet surface: almost all triangles face one way, open
     if not closed and (frac_pos > 0.95 or frac_pos < 0.05):
-        return _single_sheet(mesh, sq, pr, valid, loops, valid_mesh, report, anterior_point, other_leaflets)
+        return _single_sheet(mesh, sq, vertex_eta, vertex_omega, valid, loops, report, anterior_point,
+                             other_leaflets)
 
     labels = np.full(m, UNASSIGNED, np.int8)
     labels[valid & (dots > 0)] = VENTRICULAR
@@ -259,10 +266,7 @@ def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_p
     interface = (labels[fa] != labels[fb]) & (labels[fa] != UNASSIGNED) & (labels[fb] != UNASSIGNED)
     rim_edges = np.sort(half_edges.directed[half_edges.pair_a[interface]], axis=1)
     rim_loops = _chain_edges(rim_edges)
-    needed = np.unique(np.concatenate([mesh.faces[sample].ravel()] + [l for l in rim_loops]
-))
-    vertex_eta, vertex_omega = _vertex_parameters(mesh, sq, needed)
-    folded = _folded_fraction(mesh, labels, vertex_eta, vertex_omega, sample)
+    folded = _folded_fraction(mesh, labels, vertex_eta, vertex_omega, sample, areas)
     report["folded_fraction"] = folded
     report["rim_loops"] = len(rim_loops)
 
@@ -280,7 +284,7 @@ def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_p
                                       mesh.points, other_leaflets)
     elif not closed and len(loops) >= 2:
         kind = "open-valve"
-        ann, fre = _rims_of_open_surface(mesh, sq, loops, rim_loops, valid_mesh, vertex_eta, vertex_omega)
+        ann, fre = _rims_of_open_surface(mesh, loops, rim_loops, vertex_eta, vertex_omega)
     else:
         reason = _refusal(closed, genus, coverage, rim_loops, loops, folded, n_pieces)
         raise MeshError(reason)
@@ -294,12 +298,86 @@ def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_p
     closed_rims = kind in ("valve", "open-valve")
     ann_pts = smooth_curve(mesh.points[ann] if ann.dtype.kind == "i" else ann, closed_rims)
     fre_pts = smooth_curve(mesh.points[fre] if fre.dtype.kind == "i" else fre, closed_rims)
+    if kind in ("valve", "leaflet"):
+        # Rims drawn by the A/V label boundary wander across the cap with the noise of the
+        # triangle normals; the cap's tip, fitted to all cap vertices nearby, does not.
+        cap = valid & (np.abs(dots) < 0.8)
+        ann_pts = smooth_curve(cap_tips(mesh, sq, ann_pts, cap), closed_rims)
+        fre_pts = smooth_curve(cap_tips(mesh, sq, fre_pts, cap), closed_rims)
     part = Partition(labels, kind, ann_pts, fre_pts,
                      _eta_omega(sq, ann_pts), _eta_omega(sq, fre_pts), atrial, ventricular, None, report)
     part.frame = valve_frame(sq, part, anterior_point)
     report["anterior_inferred"] = part.frame.anterior_inferred
     part.rim_points = mesh.points[np.unique(np.concatenate(rim_loops))] if rim_loops else None
     return part
+
+
+def cap_tips(mesh: Mesh, sq: Superquadric, curve: np.ndarray, cap_faces: np.ndarray,
+             window_mm: float | None = None) -> np.ndarray:
+    """Move each point of a rough rim curve to the tip of the rounded cap around it.
+
+    The tip is where the surface normal is perpendicular to the superquadric normal ``n``:
+    across the cap, the surface's extent ``u`` along the superquadric's eta direction is
+    largest (or smallest) there. Around each curve point, the vertices of ``cap_faces``
+    within the window are given local coordinates (u; v along ``n``; w along the curve) and
+    ``u = a + b v + c v^2 + d w + e w^2 + f v w`` is fitted by weighted least squares; the
+    tip is the parabola's vertex at w = 0. Points where the fit is not a cap (too few
+    vertices, no curvature, vertex outside the data) are kept as they were.
+
+    Parameters
+    ----------
+    curve : (N, 3)
+        Rough rim points, in order (mm).
+    cap_faces : (M,) bool
+        Triangles that can belong to a cap (normal far from the superquadric normal).
+    window_mm : float, optional
+        Radius of the neighbourhood used for each point; default 4 mean edge lengths of the
+        cap triangles, at least 1 mm.
+    """
+    from scipy.spatial import cKDTree
+
+    curve = np.asarray(curve, float)
+    if len(curve) < 3 or not cap_faces.any():
+        return curve
+    cap_vertices = np.unique(mesh.faces[cap_faces].ravel())
+    pts = mesh.points[cap_vertices]
+    if window_mm is None:
+        f = mesh.faces[cap_faces]
+        edge = np.linalg.norm(mesh.points[f[:, 1]] - mesh.points[f[:, 0]], axis=1).mean()
+        window_mm = max(4.0 * edge, 1.0)
+    pr = sq.project(curve, tol=1e-6)
+    n = sq.normal(pr.eta, pr.omega)
+    h = 1e-4
+    t_eta = sq.point(pr.eta + h, pr.omega) - sq.point(pr.eta - h, pr.omega)
+    tangent = np.gradient(curve, axis=0)
+    t_w = tangent - np.einsum("ij,ij->i", tangent, n)[:, None] * n
+    t_w /= np.maximum(np.linalg.norm(t_w, axis=1, keepdims=True), 1e-12)
+    t_u = np.cross(t_w, n)
+    t_u *= np.sign(np.einsum("ij,ij->i", t_u, t_eta))[:, None] + (np.einsum("ij,ij->i", t_u, t_eta) == 0)[:, None]
+    tree = cKDTree(pts)
+    neighbourhoods = tree.query_ball_point(curve, window_mm)
+    out = curve.copy()
+    sigma_w = 0.5 * window_mm
+    for k, idx in enumerate(neighbourhoods):
+        if len(idx) < 10:
+            continue
+        rel = pts[idx] - curve[k]
+        u, v, w = rel @ t_u[k], rel @ n[k], rel @ t_w[k]
+        weight = np.sqrt(np.exp(-0.5 * (w / sigma_w) ** 2))
+        design = np.stack([np.ones_like(u), v, v * v, w, w * w, v * w], 1)
+        coef = np.linalg.lstsq(design * weight[:, None], u * weight, rcond=None)[0]
+        a, b, c = coef[:3]
+        if abs(c) < 1e-9:
+            continue
+        v_tip = -b / (2 * c)
+        if not (v.min() <= v_tip <= v.max()):
+            continue
+        u_tip = a - b * b / (4 * c)
+        # A cap bulges outwards: the tip is the extreme of u, on the side the cap faces.
+        if np.sign(u_tip - np.median(u)) != -np.sign(c) or abs(u_tip) > window_mm:
+            continue
+        out[k] = curve[k] + u_tip * t_u[k] + v_tip * n[k]
+    return out
 
 
 def smooth_curve(curve: np.ndarray, closed: bool, harmonics: int = 48, n: int | None = None) -> np.ndarray:
@@ -328,19 +406,6 @@ def smooth_curve(curve: np.ndarray, closed: bool, harmonics: int = 48, n: int | 
     return out
 
 
-def _vertex_parameters(mesh: Mesh, sq: Superquadric, which=None):
-    """(eta, omega) per vertex; with ``which``, only those vertices (NaN elsewhere)."""
-    if which is None:
-        pr = sq.project(mesh.points)
-        return pr.eta, pr.omega
-    eta = np.full(mesh.n_points, np.nan)
-    omega = np.full(mesh.n_points, np.nan)
-    if len(which):
-        pr = sq.project(mesh.points[which])
-        eta[which], omega[which] = pr.eta, pr.omega
-    return eta, omega
-
-
 def _axis_distance(sq: Superquadric, pts: np.ndarray) -> np.ndarray:
     """Distance from the superquadric's axis, scaled by its cross-section (a1, a2)."""
     local = sq.to_local(pts)
@@ -352,7 +417,7 @@ def _eta_omega(sq: Superquadric, pts: np.ndarray) -> np.ndarray:
     return np.stack([pr.eta, pr.omega], 1)
 
 
-def _folded_fraction(mesh: Mesh, labels: np.ndarray, eta, omega, sample) -> float:
+def _folded_fraction(mesh: Mesh, labels: np.ndarray, eta, omega, sample, face_areas) -> float:
     """Area fraction of (sampled) triangles whose image in (eta, omega) is turned over
     relative to the majority of their side."""
     f = mesh.faces[sample]
@@ -361,7 +426,7 @@ def _folded_fraction(mesh: Mesh, labels: np.ndarray, eta, omega, sample) -> floa
     dw1 = np.angle(np.exp(1j * (w[:, 1] - w[:, 0])))
     dw2 = np.angle(np.exp(1j * (w[:, 2] - w[:, 0])))
     signed = (e[:, 1] - e[:, 0]) * dw2 - (e[:, 2] - e[:, 0]) * dw1
-    areas = mesh.face_areas()[sample]
+    areas = face_areas[sample]
     folded_area = 0.0
     total = 0.0
     for side in (ATRIAL, VENTRICULAR):
@@ -411,29 +476,14 @@ def _split_leaflet_rim(loop, vertex_radius, vertex_omega, points=None, neighbour
             _orient_and_start(trim(fre), vertex_omega, False))
 
 
-def _rims_of_open_surface(mesh, sq, loops, rim_loops, valid_mesh, vertex_eta, vertex_omega):
+def _rims_of_open_surface(mesh, loops, rim_loops, vertex_eta, vertex_omega):
     """Annulus / free edge of a surface cut open at one or both rims.
 
     Boundary loops of the cut stand in for the missing A/V interface: where both sides
     end in their own loop at the same rim, the rim curve is their average on a common
     omega grid.
     """
-    # boundary loops are in valid_mesh's vertex numbering: map back through coordinates
-    from scipy.spatial import cKDTree
-
-    tree = cKDTree(mesh.points)
-    candidates = []
-    for l in loops:
-        _, idx = tree.query(valid_mesh.points[l])
-        candidates.append(("boundary", np.asarray(idx, np.int64)))
-    for l in rim_loops:
-        candidates.append(("interface", l))
-    missing = np.unique(np.concatenate([c for _, c in candidates]))
-    missing = missing[np.isnan(vertex_eta[missing])]
-    if len(missing):  # boundary-loop vertices were not projected yet
-        vertex_eta, vertex_omega = vertex_eta.copy(), vertex_omega.copy()
-        pr = sq.project(mesh.points[missing])
-        vertex_eta[missing], vertex_omega[missing] = pr.eta, pr.omega
+    candidates = [("boundary", l) for l in loops] + [("interface", l) for l in rim_loops]
     eta_mean = np.array([vertex_eta[c].mean() for _, c in candidates])
     split = 0.5 * (eta_mean.max() + eta_mean.min())
     top = [c for (k, c), e in zip(candidates, eta_mean) if e >= split]
@@ -475,12 +525,9 @@ def _refusal(closed, genus, coverage, rim_loops, loops, folded, n_pieces) -> str
             + figures + ". Check the segmentation for holes, handles or merged structures.")
 
 
-def _single_sheet(mesh, sq, pr, valid, loops, valid_mesh, report, anterior_point, other_leaflets=None):
-    from scipy.spatial import cKDTree
-
-    tree = cKDTree(mesh.points)
-    mapped = [np.asarray(tree.query(valid_mesh.points[l])[1], np.int64) for l in loops]
-    vertex_eta, vertex_omega = _vertex_parameters(mesh, sq, np.unique(np.concatenate(mapped)) if mapped else [])
+def _single_sheet(mesh, sq, vertex_eta, vertex_omega, valid, loops, report, anterior_point,
+                  other_leaflets=None):
+    mapped = loops
     if len(mapped) >= 2:
         eta_mean = [vertex_eta[l].mean() for l in mapped]
         order = np.argsort(eta_mean)[::-1]

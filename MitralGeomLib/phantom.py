@@ -128,26 +128,43 @@ class PhantomTruth:
         return side_surface(self.superquadric, lambda e, w: self.deviation(side, e, w), self.eta_annulus,
                             self.eta_free_edge, self.omega_range, n_s, n_omega)
 
-    def rim_curve(self, which: str, n: int = 2000) -> np.ndarray:
+    def rim_curve(self, which: str, n: int = 2000, reference: Superquadric | None = None) -> np.ndarray:
         """Closed (or, for one leaflet, open) rim curve at the tip of its rounded cap.
 
         ``which`` is "annulus" or "free_edge". The tip is where the cap's surface normal is
         perpendicular to the superquadric normal, the line a partition by normal direction
-        draws between the two sides.
+        draws between the two sides. A round cap has no tip of its own: with a
+        ``reference`` superquadric (e.g. one fitted to the phantom, whose normal differs
+        from the truth's by a few degrees) the tip is taken where the cap's normal is
+        perpendicular to the reference's normal instead, which moves it along the cap by
+        (cap radius) x (angle between the normals).
         """
         w0, w1 = self.omega_range
         full = np.isclose(w1 - w0, 2 * np.pi)
         omega = np.linspace(w0, w1, n, endpoint=not full)
         eta = self.eta_annulus(omega) if which == "annulus" else self.eta_free_edge(omega)
         direction = 1.0 if which == "annulus" else -1.0
-        centre, _, b = _cap_frame(self.superquadric, self.medial_deviation, eta, omega, direction)
-        return centre + 0.5 * self.thickness(eta, omega)[:, None] * b
+        centre, normal, b = _cap_frame(self.superquadric, self.medial_deviation, eta, omega, direction)
+        radius = 0.5 * self.thickness(eta, omega)[:, None]
+        tip = centre + radius * b
+        if reference is None:
+            return tip
+        # The cap is the half circle centre + r (cos(phi) b + sin(phi) n), |phi| <= pi/2; its
+        # normal there is perpendicular to the reference normal m where
+        # tan(phi) = -(b.m) / (n.m). m is taken at the tip's foot, so iterate.
+        for _ in range(4):
+            foot = reference.project(tip)
+            m = reference.normal(foot.eta, foot.omega)
+            phi = np.arctan(-np.einsum("ij,ij->i", b, m) / np.einsum("ij,ij->i", normal, m))
+            tip = centre + radius * (np.cos(phi)[:, None] * b + np.sin(phi)[:, None] * normal)
+        return tip
 
-    def measurements(self, n: int = 4000) -> dict:
-        """Reference values computed from the definition (dense truth curves)."""
+    def measurements(self, n: int = 4000, reference: Superquadric | None = None) -> dict:
+        """Reference values computed from the definition (dense truth curves; ``reference``
+        as in `rim_curve`)."""
         from .measures import ring_measurements  # noqa: PLC0415 - measures depends on nothing here
 
-        return ring_measurements(self.rim_curve("annulus", n), frame=self.superquadric.rotation)
+        return ring_measurements(self.rim_curve("annulus", n, reference), frame=self.superquadric.rotation)
 
 
 @dataclass

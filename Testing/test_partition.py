@@ -23,16 +23,19 @@ def label_accuracy(part, ph):
     return np.mean(part.labels[sel] == ph.labels[sel])
 
 
-def rim_error(part, ph):
-    ta = cKDTree(ph.truth.rim_curve("annulus", 4000)).query(part.annulus)[0].mean()
-    tf = cKDTree(ph.truth.rim_curve("free_edge", 4000)).query(part.free_edge)[0].mean()
+def rim_error(part, ph, sq):
+    """Mean distance (mm) of the rims from the truth's cap tips, taken relative to the
+    superquadric the partition used (a round cap's tip depends on the reference normal)."""
+    ta = cKDTree(ph.truth.rim_curve("annulus", 4000, sq)).query(part.annulus)[0].mean()
+    tf = cKDTree(ph.truth.rim_curve("free_edge", 4000, sq)).query(part.free_edge)[0].mean()
     return ta, tf
 
 
 @pytest.fixture(scope="module")
 def clean_case():
     ph = mg.make_phantom()
-    return ph, partition(ph.mesh, fitted(ph.mesh))
+    sq = fitted(ph.mesh)
+    return ph, partition(ph.mesh, sq), sq
 
 
 @pytest.mark.parametrize("options", [{"noise_mm": 0.05, "seed": 1}, {"fragments": 4, "seed": 2},
@@ -40,21 +43,21 @@ def clean_case():
 def test_labels_and_rims_under_noise_fragments_and_motion(options):
     ph = mg.make_phantom(**options)
     loss = "soft_l1" if "fragments" in options else "linear"
-    part = partition(ph.mesh, fitted(ph.mesh, loss=loss))
+    sq = fitted(ph.mesh, loss=loss)
+    part = partition(ph.mesh, sq)
     assert part.kind == "valve"
     assert label_accuracy(part, ph) >= 0.995
-    ann, free = rim_error(part, ph)
-    limit = 0.2 if "noise_mm" in options else 0.1
-    assert ann < limit and free < limit
+    ann, free = rim_error(part, ph, sq)
+    assert ann < 0.1 and free < 0.1
     if "fragments" in options:
         frag = ph.labels == 3
         assert (part.labels[frag] == 2).all()
 
 
 def test_clean_phantom_partition(clean_case):
-    ph, part = clean_case
+    ph, part, sq = clean_case
     assert label_accuracy(part, ph) >= 0.995
-    ann, free = rim_error(part, ph)
+    ann, free = rim_error(part, ph, sq)
     assert ann < 0.1 and free < 0.1
     # annulus is the rim nearer the atrium
     assert part.annulus_eta_omega[:, 0].mean() > part.free_edge_eta_omega[:, 0].mean()
@@ -68,7 +71,7 @@ def test_clean_phantom_partition(clean_case):
 
 
 def test_valve_frame_points_to_anterior_and_commissures(clean_case):
-    ph, part = clean_case
+    ph, part, sq = clean_case
     R = part.frame.rotation
     assert part.frame.anterior_inferred
     assert R[:, 1] @ np.array([0, 1.0, 0]) > 0.99  # phantom's anterior is +y
@@ -80,13 +83,13 @@ def test_valve_frame_points_to_anterior_and_commissures(clean_case):
 
 
 def test_measurements_match_truth_definition(clean_case):
-    ph, part = clean_case
+    ph, part, sq = clean_case
     got = partition_measurements(part)
-    truth = ph.truth.measurements()
+    truth = ph.truth.measurements(reference=sq)
     for k in ("Annulus perimeter", "AP distance", "Commissural width", "Annulus height",
               "Annulus area (2D)", "Annulus area (3D)"):
         assert abs(got[k] - truth[k]) <= 0.01 * abs(truth[k]), (k, got[k], truth[k])
-    free_truth = mg.measures.polyline_length(ph.truth.rim_curve("free_edge", 4000))
+    free_truth = mg.measures.polyline_length(ph.truth.rim_curve("free_edge", 4000, sq))
     assert abs(got["Free edge length"] - free_truth) <= 0.01 * free_truth
     # leaflet area: the atrial side up to the rims (cap tips), on a dense phantom
     dense = mg.make_phantom(n_omega=1200, n_s=200, n_cap=16)
@@ -105,7 +108,7 @@ def test_leaflets_analysed_apart_over_one_superquadric():
         part = partition(ph.mesh, sq, other_leaflets=other.mesh.points)
         assert part.kind == "leaflet"
         assert label_accuracy(part, ph) >= 0.995
-        ann, free = rim_error(part, ph)
+        ann, free = rim_error(part, ph, sq)
         assert ann < 0.1 and free < 0.1
 
 
@@ -195,7 +198,8 @@ def test_surface_cut_open_at_the_annulus():
     annulus_cap = (ph.labels == 2) & (eta_c > mid)
     cut, _ = ph.mesh.submesh(~annulus_cap)
     assert len(cut.boundary_loops()) == 2
-    part = partition(cut, fitted(cut))
+    sq = fitted(cut)
+    part = partition(cut, sq)
     assert part.kind == "open-valve"
     keep = ph.labels[~annulus_cap]
     sel = keep <= 1
@@ -204,5 +208,5 @@ def test_surface_cut_open_at_the_annulus():
     # inside the cap's tip
     tip = cKDTree(ph.truth.rim_curve("annulus", 4000)).query(part.annulus)[0]
     assert 0.3 < np.mean(tip) < 0.8
-    free = cKDTree(ph.truth.rim_curve("free_edge", 4000)).query(part.free_edge)[0]
+    free = cKDTree(ph.truth.rim_curve("free_edge", 4000, sq)).query(part.free_edge)[0]
     assert free.mean() < 0.1
