@@ -40,8 +40,8 @@ class Settings:
     leaflet band off the equator ridge; None for the thesis objective alone), loss
     ("linear" or a robust loss for leftover chordae), atrial_direction / anterior_point
     (3-vectors in input coordinates, optional), max_fit_points (subsample size),
-    polish_evaluations (trust-region evaluations on all points after the subsample fit; the
-    deviation fields absorb what is left, so a few are enough).
+    polish_evaluations (at most this many Gauss-Newton steps on all points after the
+    subsample fit; the deviation fields absorb what is left, so a few are enough).
     Partition: rim_cos (uncertain-triangle threshold), rim_band_mm (samples this close to a
     rim are left out of the fields).
     Fields: K, L (mode orders in u = 2 eta and omega), lam (LASSO weight in mm), tol,

@@ -340,6 +340,14 @@ def project_local(sq: "Superquadric", local: np.ndarray, tol: float = 1e-9, max_
     """
     x = np.asarray(local, float)
     n_pts = len(x)
+    if n_pts > 2 * _BLOCK:  # in blocks, for the cache (see `_Model.residuals`)
+        foot, distance = np.empty_like(x), np.empty(n_pts)
+        converged, iterations = np.empty(n_pts, bool), 0
+        for start in range(0, n_pts, _BLOCK):
+            block = slice(start, start + _BLOCK)
+            foot[block], distance[block], converged[block], it = project_local(sq, x[block], tol, max_iter)
+            iterations = max(iterations, it)
+        return foot, distance, converged, iterations
     scale = max(sq.a1, sq.a2, sq.a3)
     floor = 1e-12 * scale
     rho, _ = _radial_and_gradient(sq, x, floor)
@@ -431,7 +439,7 @@ class FitReport:
     objective: float  # 0.5 * sum of (weighted, loss-transformed) squared residuals, all points
     rms_radial_mm: float
     p95_radial_mm: float
-    iterations: int  # residual evaluations of the final polish
+    iterations: int  # steps of the polish on all points, or evaluations of the final TRF solve
     status: str  # the optimiser's convergence reason
     starts: int  # starting poses tried
     n_points: int
@@ -440,6 +448,88 @@ class FitReport:
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
+
+
+#: scipy's robust losses as (rho(z), rho'(z)) of z = (r / f_scale)^2.
+_LOSSES = {
+    "linear": (lambda z: z, lambda z: np.ones_like(z)),
+    "soft_l1": (lambda z: 2 * (np.sqrt(1 + z) - 1), lambda z: 1 / np.sqrt(1 + z)),
+    "huber": (lambda z: np.where(z <= 1, z, 2 * np.sqrt(z) - 1), lambda z: np.where(z <= 1, 1.0, 1 / np.sqrt(np.maximum(z, 1)))),
+    "cauchy": (np.log1p, lambda z: 1 / (1 + z)),
+    "arctan": (np.arctan, lambda z: 1 / (1 + z * z)),
+}
+
+
+def _robust_cost(r, loss, f_scale):
+    if loss == "linear":
+        return 0.5 * float(r @ r)
+    return 0.5 * f_scale ** 2 * float(np.sum(_LOSSES[loss][0]((r / f_scale) ** 2)))
+
+
+def _normal_equations(model: "_Model", p, X, sqrt_w, loss="linear", f_scale=1.0, block=None):
+    """Cost, J^T W J and J^T W r on all points, a block at a time (no (N, P) Jacobian is
+    kept); W holds the robust loss' weights rho'((r / f_scale)^2) (iteratively reweighted
+    Gauss-Newton for the robust losses). Two threads over the blocks were slower (the GIL
+    between numpy's many short loops)."""
+    n = model.n_params()
+    block = block or _BLOCK
+    JtJ, Jtr, cost = np.zeros((n, n)), np.zeros(n), 0.0
+    for start in range(0, len(X), block):
+        sl = slice(start, start + block)
+        r, J = model.residuals(p, X[sl], sqrt_w[sl], jac=True)
+        Jt = J.T  # contiguous rows
+        cost += _robust_cost(r, loss, f_scale)
+        if loss != "linear":
+            weight = _LOSSES[loss][1]((r / f_scale) ** 2)
+            JtJ += (Jt * weight) @ Jt.T
+            Jtr += Jt @ (weight * r)
+        else:
+            JtJ += Jt @ Jt.T
+            Jtr += Jt @ r
+    return cost, JtJ, Jtr
+
+
+def _polish_all_points(model: "_Model", p, X, sqrt_w, lo, hi, max_steps: int, loss="linear", f_scale=1.0,
+                       ftol: float = 1e-8):
+    """Levenberg-Marquardt steps on all points from the normal equations.
+
+    The subsample fit (trust-region-reflective) has done the search; what is left is a few
+    steps from close by, for which J^T J (P x P, summed block by block) carries everything:
+    scipy's TRF would take an SVD of the full (N, P) Jacobian at each step, which costs more
+    than the residuals themselves on a million points. Steps are scaled by diag(J^T J) (as
+    ``x_scale="jac"``) and kept inside the bounds.
+
+    Returns
+    -------
+    p, cost, steps taken, status
+    """
+    p = np.clip(np.asarray(p, float), lo, hi)
+    lam = 1e-6
+    cost, A, g = _normal_equations(model, p, X, sqrt_w, loss, f_scale)
+    status = f"stopped after {max_steps} Gauss-Newton step(s) on all points"
+    steps = 0
+    for steps in range(1, max_steps + 1):
+        d = np.maximum(np.diag(A), 1e-300)
+        # A trial point's normal equations are computed in one pass with its cost: steps
+        # are rarely rejected this close to the optimum, and an accepted one needs them.
+        # Where the data meet the hourglass' equator ridge the objective is not smooth, and
+        # near its optimum Gauss-Newton steps stop paying: after two rejected steps (each
+        # as dear as an accepted one) the polish ends.
+        for _ in range(3):
+            trial = np.clip(p - np.linalg.solve(A + lam * np.diag(d), g), lo, hi)
+            trial_cost, trial_A, trial_g = _normal_equations(model, trial, X, sqrt_w, loss, f_scale)
+            if trial_cost < cost:
+                break
+            log.debug("polish: step rejected at lambda %.1e", lam)
+            lam *= 30.0
+        else:
+            return p, cost, steps - 1, "steps on all points stopped lowering the objective"
+        decrease = (cost - trial_cost) / max(cost, 1e-300)
+        p, cost, A, g, lam = trial, trial_cost, trial_A, trial_g, max(lam / 4.0, 1e-9)
+        log.debug("polish step %d: objective %.12g (relative decrease %.1e)", steps, cost, decrease)
+        if decrease < ftol:
+            return p, cost, steps, f"objective change {decrease:.1e} < {ftol:.0e} on all points"
+    return p, cost, steps, status
 
 
 def _axis_rotation(about: int, angle: float) -> np.ndarray:
@@ -456,6 +546,10 @@ def _d_axis_rotation(about: int, angle: float) -> np.ndarray:
     if about == 0:
         return np.array([[0, 0, 0], [0, -s, -c], [0, c, -s]])
     return np.array([[-s, 0, c], [0, 0, 0], [-c, 0, -s]])
+
+
+#: Points per block in `_Model.residuals` (the temporaries of one block fit in cache).
+_BLOCK = 16384
 
 
 class _Model:
@@ -490,17 +584,40 @@ class _Model:
         return Superquadric(a1, a2, a3, e1, e2, theta, centre, self.tilt(alpha, beta))
 
     def residuals(self, p, X, sqrt_w, jac: bool = False):
+        """Weighted residuals (N,) and, with ``jac``, their Jacobian (N, n_params).
+
+        The Jacobian is built one parameter per contiguous row and returned transposed (a
+        Fortran-ordered view): column-wise writes into an (N, 11) array were most of the
+        cost on a million points. Large inputs go through in blocks, so the forty-odd
+        temporaries stay in cache instead of being fresh, page-faulting arrays each time.
+        """
+        X = np.asarray(X, float)
+        n = len(X)
+        if n > 2 * _BLOCK:
+            r = np.empty(n)
+            Jt = np.empty((self.n_params(), n)) if jac else None
+            for start in range(0, n, _BLOCK):
+                block = slice(start, min(start + _BLOCK, n))
+                out = self.residuals(p, X[block], sqrt_w[block], jac)
+                if jac:
+                    r[block], Jt[:, block] = out[0], out[1].T
+                else:
+                    r[block] = out
+            return (r, Jt.T) if jac else r
         a1, a2, a3, e1, e2, theta, centre, alpha, beta = self.unpack(p)
         rx, ry = _axis_rotation(0, alpha), _axis_rotation(1, beta)
         rz = rotation_z(theta)
         M = self.base @ rx @ ry @ rz
-        q = X - centre
-        L = q @ M
-        x, y, z = L[:, 0], L[:, 1], L[:, 2]
+        local = M.T @ X.T  # (3, N): one contiguous row per local coordinate
+        local -= (M.T @ centre)[:, None]
+        x, y, z = local
         tiny = 1e-300
-        lx = np.log(np.maximum(np.abs(x) * (1 / a1), tiny))
-        ly = np.log(np.maximum(np.abs(y) * (1 / a2), tiny))
-        lz = np.log(np.maximum(np.abs(z) * (1 / a3), tiny))
+        ax = np.maximum(np.abs(x), tiny)
+        ay = np.maximum(np.abs(y), tiny)
+        az = np.maximum(np.abs(z), tiny)
+        lx = np.log(ax) - np.log(a1)
+        ly = np.log(ay) - np.log(a2)
+        lz = np.log(az) - np.log(a3)
         A = np.exp((2 / e2) * lx)
         B = np.exp((2 / e2) * ly)
         S = A + B
@@ -510,7 +627,7 @@ class _Model:
         F = G + C
         lF = np.log(F)
         if self.objective == "radial":  # |x| (1 - F^(-e1/2)), mm
-            rad = np.sqrt(np.einsum("ij,ij->i", L, L))
+            rad = np.sqrt(x * x + y * y + z * z)
             Fm = np.exp(-0.5 * e1 * lF)
             r = rad * (1.0 - Fm)
         else:
@@ -521,55 +638,62 @@ class _Model:
         r *= sqrt_w
         if not jac:
             return r
-        J = np.empty((len(X), self.n_params()))
+        Jt = np.empty((self.n_params(), len(x)))
         Gp = (e2 / e1) * G / S  # dG/dS
-        # dF/dL; A/x written as A/|x| sgn(x) with |x| kept off zero
-        dF_dL = np.empty_like(L)
-        dF_dL[:, 0] = np.copysign(Gp * (2 / e2) * A / np.maximum(np.abs(x), tiny), x)
-        dF_dL[:, 1] = np.copysign(Gp * (2 / e2) * B / np.maximum(np.abs(y), tiny), y)
-        dF_dL[:, 2] = np.copysign((2 / e1) * C / np.maximum(np.abs(z), tiny), z)
-        dF_a1 = Gp * (-(2 / e2) / a1) * A
-        dF_a2 = Gp * (-(2 / e2) / a2) * B
-        dF_a3 = (-(2 / e1) / a3) * C
+        GpA, GpB = Gp * A, Gp * B
+        # dF/dL, with A/x written as A/|x| sgn(x) and |x| kept off zero
+        dF_dL = np.empty((3, len(x)))
+        np.copysign((2 / e2) * GpA / ax, x, out=dF_dL[0])
+        np.copysign((2 / e2) * GpB / ay, y, out=dF_dL[1])
+        np.copysign((2 / e1) * C / az, z, out=dF_dL[2])
         dF_e1 = (-e2 / e1 ** 2) * G * lS + (-2 / e1 ** 2) * C * lz
-        dF_e2 = G * lS / e1 + Gp * (A * lx + B * ly) * (-2 / e2 ** 2)
+        dF_e2 = G * lS / e1 + (GpA * lx + GpB * ly) * (-2 / e2 ** 2)
         if self.objective == "radial":
             dr_dF = rad * 0.5 * e1 * Fm / F
-            J[:, 0] = dr_dF * dF_a1
-            J[:, 1] = dr_dF * dF_a2
-            J[:, 2] = dr_dF * dF_a3
-            J[:, 3] = dr_dF * dF_e1 + rad * Fm * 0.5 * lF
-            J[:, 4] = dr_dF * dF_e2
-            dr_dL = L * ((1.0 - Fm) / np.maximum(rad, tiny))[:, None] + dr_dF[:, None] * dF_dL
+            Jt[0] = dr_dF * GpA * (-(2 / e2) / a1)
+            Jt[1] = dr_dF * GpB * (-(2 / e2) / a2)
+            Jt[2] = dr_dF * C * (-(2 / e1) / a3)
+            Jt[3] = dr_dF * dF_e1 + rad * Fm * 0.5 * lF
+            Jt[4] = dr_dF * dF_e2
+            dr_dL = dF_dL * dr_dF
+            dr_dL += np.stack([x, y, z]) * ((1.0 - Fm) / np.maximum(rad, tiny))
         else:
             dr_dF = K * e1 * Fe / F
             if self.objective == "thesis":
                 dK = (K / (2 * a1), K / (2 * a2), K / (e1 * a3), -K * np.log(a3) / e1 ** 2)
             else:
                 dK = (K / (2 * a1), K / (2 * a2), K / (2 * a3), 0.0)
-            J[:, 0] = dr_dF * dF_a1 + dK[0] * core
-            J[:, 1] = dr_dF * dF_a2 + dK[1] * core
-            J[:, 2] = dr_dF * dF_a3 + dK[2] * core
-            J[:, 3] = dr_dF * dF_e1 + dK[3] * core + K * Fe * lF
-            J[:, 4] = dr_dF * dF_e2
-            dr_dL = dr_dF[:, None] * dF_dL
-        # Pose: L = (X - c) @ M, so dL/dp = (X - c) @ dM/dp and dL/dc = -M^T.
-        drz = np.array([[-np.sin(theta), -np.cos(theta), 0], [np.cos(theta), -np.sin(theta), 0], [0, 0, 0]])
-        pose = [self.base @ rx @ ry @ drz]
-        if self.mode == "free":
-            pose += [self.base @ _d_axis_rotation(0, alpha) @ ry @ rz, self.base @ rx @ _d_axis_rotation(1, beta) @ rz]
-        # dr/dp = sum_k dr_dL[k] (q @ dM)[k] = q . (dM @ dr_dL) row-wise
-        dr_dc = -(dr_dL @ M.T)
-        J[:, 5] = np.einsum("ij,ij->i", q, dr_dL @ pose[0].T)
+            Jt[0] = dr_dF * GpA * (-(2 / e2) / a1) + dK[0] * core
+            Jt[1] = dr_dF * GpB * (-(2 / e2) / a2) + dK[1] * core
+            Jt[2] = dr_dF * C * (-(2 / e1) / a3) + dK[2] * core
+            Jt[3] = dr_dF * dF_e1 + dK[3] * core + K * Fe * lF
+            Jt[4] = dr_dF * dF_e2
+            dr_dL = dF_dL * dr_dF
+        # Pose: L = M^T (X - c) with M = base Rx(alpha) Ry(beta) Rz(theta). dL/dc = -M^T, and
+        # each angle turns L about a fixed axis w_k: dL/dk = w_k x L, so
+        # dr/dk = dr_dL . (w_k x L) = w_k . (L x dr_dL), one cross product for all angles.
         if self.mode == "thesis":
-            J[:, 6] = dr_dc[:, 2]
+            np.matmul(-M[2], dr_dL, out=Jt[6])
         else:
-            J[:, 6:9] = dr_dc
+            np.matmul(-M, dr_dL, out=Jt[6:9])
+        dx, dy, dz = dr_dL
+        moment = np.empty_like(dr_dL)  # L x dr_dL (np.cross is several times slower here)
+        np.subtract(y * dz, z * dy, out=moment[0])
+        np.subtract(z * dx, x * dz, out=moment[1])
+        np.subtract(x * dy, y * dx, out=moment[2])
+        drz = np.array([[-np.sin(theta), -np.cos(theta), 0], [np.cos(theta), -np.sin(theta), 0], [0, 0, 0]])
+        turns = [drz.T @ rz]
         if self.mode == "free":
-            J[:, 9] = np.einsum("ij,ij->i", q, dr_dL @ pose[1].T)
-            J[:, 10] = np.einsum("ij,ij->i", q, dr_dL @ pose[2].T)
-        J *= sqrt_w[:, None]
-        return r, J
+            ryz = ry @ rz
+            turns += [ryz.T @ (_d_axis_rotation(0, alpha).T @ rx) @ ryz, rz.T @ (_d_axis_rotation(1, beta).T @ ry) @ rz]
+        axes = np.array([[k[2, 1], k[0, 2], k[1, 0]] for k in turns])
+        if self.mode == "free":
+            pose_rows = axes @ moment
+            Jt[5], Jt[9], Jt[10] = pose_rows
+        else:
+            Jt[5] = axes[0] @ moment
+        Jt *= sqrt_w
+        return r, Jt.T
 
     def bounds(self, scale):
         lo = [1e-3 * scale] * 3 + [0.1, 0.1, -np.pi]
@@ -633,7 +757,8 @@ def _weighted_subsample(n: int, w: np.ndarray, k: int, rng) -> np.ndarray:
 def fit(points, weights=None, mode: str = "free", objective: str = "thesis", loss: str = "linear",
         f_scale: float | None = None, atrial_direction=None, max_fit_points: int = 20000,
         polish: bool = True, polish_max_nfev: int = 10, tolerances: dict | None = None, seed: int = 0,
-        initial: "Superquadric | None" = None, refine: str | None = None) -> tuple["Superquadric", FitReport]:
+        initial: "Superquadric | None" = None, refine: str | None = None,
+        polish_ftol: float = 1e-7) -> tuple["Superquadric", FitReport]:
     """Fit a superquadric to leaflet points (thesis C.3).
 
     Parameters
@@ -658,9 +783,10 @@ def fit(points, weights=None, mode: str = "free", objective: str = "thesis", los
         side of the wider rim (the annulus is wider than the free edge).
     max_fit_points : int
         Area-weighted subsample size for the multi-start and the main fit.
-    polish, polish_max_nfev : bool, int
-        Finish with trust-region steps on all points (at most ``polish_max_nfev``
-        evaluations) when the main fit used a subsample.
+    polish, polish_max_nfev, polish_ftol : bool, int, float
+        When the main fit used a subsample, finish on all points with Levenberg-Marquardt
+        steps from the normal equations (at most ``polish_max_nfev`` steps, stopping when a
+        step lowers the objective by less than ``polish_ftol``, relative).
     tolerances : dict, optional
         ``max_nfev``, ``ftol``, ``xtol`` of the trust-region-reflective solver; the
         thesis' Table 3 values by default.
@@ -678,6 +804,20 @@ def fit(points, weights=None, mode: str = "free", objective: str = "thesis", los
     (Superquadric, FitReport)
         The canonical superquadric (a1 >= a2, theta in [0, pi)) and the report.
     """
+    from threadpoolctl import threadpool_limits
+
+    # The solver's linear algebra is on tall, 11-column matrices, where OpenBLAS' threads
+    # cost more than they save (measured: a 20,000-point TRF fit 0.70 s with 2 threads,
+    # 0.25 s with 1).
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _fit(points, weights, mode=mode, objective=objective, loss=loss, f_scale=f_scale,
+                    atrial_direction=atrial_direction, max_fit_points=max_fit_points, polish=polish,
+                    polish_max_nfev=polish_max_nfev, tolerances=tolerances, seed=seed, initial=initial,
+                    refine=refine, polish_ftol=polish_ftol)
+
+
+def _fit(points, weights, *, mode, objective, loss, f_scale, atrial_direction, max_fit_points, polish,
+         polish_max_nfev, tolerances, seed, initial, refine, polish_ftol):
     from scipy.optimize import least_squares
 
     from .errors import FitError
@@ -686,11 +826,14 @@ def fit(points, weights=None, mode: str = "free", objective: str = "thesis", los
         if refine not in OBJECTIVES:
             raise InputError(f"unknown refinement objective {refine!r}; use one of {OBJECTIVES}.")
         # The first fit is only a start: no polish on all points, looser tolerances.
-        first, first_report = fit(points, weights, mode, objective, loss, f_scale, atrial_direction,
-                                  max_fit_points, False, polish_max_nfev,
-                                  {"max_nfev": 200, "ftol": 1e-10, "xtol": 1e-10}, seed, initial)
-        sq, report = fit(points, weights, mode, refine, loss, f_scale, atrial_direction,
-                         max_fit_points, polish, polish_max_nfev, tolerances, seed, first)
+        common = dict(mode=mode, loss=loss, f_scale=f_scale, atrial_direction=atrial_direction,
+                      max_fit_points=max_fit_points, polish_max_nfev=polish_max_nfev, seed=seed,
+                      polish_ftol=polish_ftol)
+        first, first_report = _fit(points, weights, objective=objective, polish=False, refine=None,
+                                  tolerances={"max_nfev": 200, "ftol": 1e-10, "xtol": 1e-10},
+                                  initial=initial, **common)
+        sq, report = _fit(points, weights, objective=refine, polish=polish, tolerances=tolerances, refine=None,
+                         initial=first, **common)
         report.starts = first_report.starts
         report.objective_name = f"{objective}+{refine}"
         return sq, report
@@ -770,12 +913,18 @@ def fit(points, weights=None, mode: str = "free", objective: str = "thesis", los
     # ---- multi-start on a small subsample, then refine the best on the full subsample
     if len(candidates) > 1:
         quick = _weighted_subsample(len(Xs), np.ones(len(Xs)), 1500, rng)
+        # A few steps tell the hopeless starting poses apart; the best three go on.
         results = []
         for model, p0 in candidates:
-            res = solve(model, p0, Xs[quick], ws[quick], 40, "linear", tight=False)
+            res = solve(model, p0, Xs[quick], ws[quick], 12, "linear", tight=False)
             results.append((_rms_radial(model.superquadric(res.x), Xs[quick]), model, res.x))
         results.sort(key=lambda t: t[0])
-        _, model, p = results[0]
+        finished = []
+        for _, model, p0 in results[:3]:
+            res = solve(model, p0, Xs[quick], ws[quick], 30, "linear", tight=False)
+            finished.append((_rms_radial(model.superquadric(res.x), Xs[quick]), model, res.x))
+        finished.sort(key=lambda t: t[0])
+        _, model, p = finished[0]
     else:
         model, p = candidates[0]
     final_on_subsample = not (polish and len(sub) < len(X))
@@ -798,24 +947,26 @@ def fit(points, weights=None, mode: str = "free", objective: str = "thesis", los
             res = solve(model, p, Xs, ws, sub_nfev, loss, f_scale_used, tight=final_on_subsample)
             p = res.x
     status, nfev = res.message, res.nfev
-    fun_full = None
+    polish_cost = None
     if not final_on_subsample:
         # The thesis objective is not smooth where the data meet the hourglass' equator
         # ridge (|z/a3|^(2/e1) with 2/e1 < 1), so every solver converges only linearly on
         # all points; the polish is capped and its status reported.
-        res = solve(model, p, X, w / w.mean(), polish_max_nfev, loss, f_scale_used)
-        p, status, nfev = res.x, res.message, res.nfev
-        fun_full = res.fun if loss == "linear" else None
+        lo, hi = model.bounds(scale)
+        p, polish_cost, nfev, status = _polish_all_points(model, p, X, np.sqrt(w / w.mean()), lo, hi,
+                                                          polish_max_nfev, loss, f_scale_used or 1.0,
+                                                          ftol=polish_ftol)
     sq = model.superquadric(p)
     flipped = False
     if mode == "free":
         sq, flipped = _atrium_up(sq, X, atrial_direction)
     sq = sq.canonical()
     radial = _radial_distance(sq, X)
-    if loss == "linear":
-        if fun_full is None:
-            fun_full = model.residuals(p, X, np.sqrt(w / w.mean())) if len(sub) < len(X) else res.fun
-        objective_value = 0.5 * float(np.sum(fun_full ** 2))
+    if polish_cost is not None:
+        objective_value = polish_cost
+    elif loss == "linear":
+        objective_value = 0.5 * float(np.sum(model.residuals(p, X, np.sqrt(w / w.mean())) ** 2)) \
+            if len(sub) < len(X) else float(res.cost)
     else:
         objective_value = float(res.cost)
     report = FitReport(mode, objective, loss, objective_value,

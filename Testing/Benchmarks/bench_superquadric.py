@@ -42,10 +42,14 @@ def baseline():
                          method="trf", x_scale="jac", max_nfev=200)
 
 
-a, b = compare(f"superquadric fit, {len(X)} vertices (ours: subsample multi-start + capped TRF polish)",
-               ours, baseline, repeat=1)
+a, b = compare(f"superquadric fit, {len(X)} vertices (ours: subsample multi-start + TRF, "
+               "normal-equation polish on all points)", ours, baseline, repeat=3, baseline_repeat=1)
 pb = b.result.x
 rel = np.abs(p_ours[:9] - pb[:9]) / np.maximum(np.abs(pb[:9]), 1.0)
+cost_ours = 0.5 * float(np.sum(model.residuals(p_ours, X, sw) ** 2))
+cost_base = float(b.result.cost)
+print(f"  objective: ours {cost_ours:.10g}, baseline {cost_base:.10g}, relative difference "
+      f"{(cost_ours - cost_base) / cost_base:+.1e} (negative: ours is lower)")
 print(f"  largest relative parameter difference to the baseline's optimum: {rel.max():.2e} "
       f"(a1 a2 a3 e1 e2 theta x0 y0 z0: {np.array2string(rel, precision=1)})")
 print(f"  our fit: {rep.status}; baseline: {b.result.message} after {b.result.nfev} evaluations")
