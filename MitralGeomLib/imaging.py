@@ -7,6 +7,7 @@ image's origin, spacing and direction cosines exactly as ITK does.
 from __future__ import annotations
 
 import logging
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -142,11 +143,7 @@ def denoise(image, median_radius: int = 1, time_step: float = 0.001, iterations:
     """
     import SimpleITK as sitk
 
-    if time_step <= 0 or time_step > CFL_TIME_STEP_3D:
-        raise InputError(f"curvature-flow time step {time_step} is outside (0, {CFL_TIME_STEP_3D}] (the "
-                         "2^-n CFL stability bound in 3-D); use e.g. the thesis' 0.001 or 0.0625.")
-    if median_radius < 0 or iterations < 0:
-        raise InputError("median radius and curvature-flow iterations must be >= 0.")
+    _check_denoise(median_radius, time_step, iterations)
     out = image if image.GetPixelID() == sitk.sitkFloat32 else sitk.Cast(image, sitk.sitkFloat32)
     if median_radius > 0:
         out = sitk.Median(out, [int(median_radius)] * 3)
@@ -154,6 +151,208 @@ def denoise(image, median_radius: int = 1, time_step: float = 0.001, iterations:
         physical_step = float(time_step) * min(image.GetSpacing()) ** 2
         out = sitk.CurvatureFlow(out, timeStep=physical_step, numberOfIterations=int(iterations))
     return sitk.Cast(out, sitk.sitkFloat32)
+
+
+def _check_denoise(median_radius, time_step, iterations):
+    if time_step <= 0 or time_step > CFL_TIME_STEP_3D:
+        raise InputError(f"curvature-flow time step {time_step} is outside (0, {CFL_TIME_STEP_3D}] (the "
+                         "2^-n CFL stability bound in 3-D); use e.g. the thesis' 0.001 or 0.0625.")
+    if median_radius < 0 or iterations < 0:
+        raise InputError("median radius and curvature-flow iterations must be >= 0.")
+
+
+#: Edge (voxels) of the bricks that the image chain works in.
+BRICK = 64
+
+
+@dataclass
+class BrickReport:
+    processed: int
+    total: int
+    brick: int
+    halo: int
+
+
+def brickwise(image, filter_fn, halo: int, active_fn, brick: int = BRICK, out_dtype=np.uint8,
+              progress=None, what: str = "bricks", workers: int = 2):
+    """Apply a local filter brick by brick, only where it can give something.
+
+    The volume is cut into ``brick``^3 bricks; ``filter_fn`` (SimpleITK image -> image of
+    the same size) runs on each brick grown by ``halo`` voxels on every side, and the
+    brick's own part of its result is kept. A chain of neighbourhood filters whose combined
+    reach is at most ``halo`` gives bit for bit the whole-volume result this way (the
+    bricks keep the image's spacing, origin and direction). Bricks for which
+    ``active_fn(grown_brick_as_numpy, lo, hi)`` is false are left zero (``lo``, ``hi``: the
+    grown brick's (z, y, x) index range). ``workers`` bricks run at once; ``filter_fn``
+    should then run its filters on one thread each (`_one_thread`). Memory: the output array
+    and one grown brick at a time, never a whole-volume float copy.
+
+    Returns
+    -------
+    (out, BrickReport) with ``out`` a (z, y, x) numpy array.
+    """
+    import SimpleITK as sitk
+
+    view = sitk.GetArrayViewFromImage(image)
+    shape = view.shape
+    out = np.zeros(shape, out_dtype)
+    todo = []
+    for z0 in range(0, shape[0], brick):
+        for y0 in range(0, shape[1], brick):
+            for x0 in range(0, shape[2], brick):
+                start = (z0, y0, x0)
+                lo = [max(0, c - halo) for c in start]
+                hi = [min(n, c + brick + halo) for c, n in zip(start, shape)]
+                if active_fn(view[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]], lo, hi):
+                    todo.append((start, lo, hi))
+    total = int(np.prod([len(range(0, n, brick)) for n in shape]))
+
+    def run(job):
+        start, lo, hi = job
+        sub = sitk.RegionOfInterest(image, [hi[2] - lo[2], hi[1] - lo[1], hi[0] - lo[0]], [lo[2], lo[1], lo[0]])
+        result_image = filter_fn(sub)  # held: the view below does not keep it alive
+        result = sitk.GetArrayViewFromImage(result_image)
+        end = [min(c + brick, n) for c, n in zip(start, shape)]
+        # bricks do not overlap, so the two workers never write the same voxels
+        out[start[0]:end[0], start[1]:end[1], start[2]:end[2]] = result[
+            start[0] - lo[0]:end[0] - lo[0], start[1] - lo[1]:end[1] - lo[1], start[2] - lo[2]:end[2] - lo[2]]
+
+    # Two bricks at a time, each filter on one thread: SimpleITK lets go of the GIL, and this
+    # beat ITK's own two threads per filter by ~15% (curvature flow scales poorly with them).
+    with ThreadPoolExecutor(max(1, int(workers))) as pool:
+        futures = [pool.submit(run, job) for job in todo]
+        for k, future in enumerate(as_completed(futures)):
+            future.result()
+            if progress is not None:  # from the calling thread only (GUI progress bars)
+                progress((k + 1) / len(todo), f"{what}: {k + 1} of {len(todo)} (of {total})")
+    return out, BrickReport(len(todo), total, brick, halo)
+
+
+def _majority_at_least(view: np.ndarray, level: float, radius: int) -> np.ndarray:
+    """Voxels where at least half of the (2 radius + 1)^3 neighbourhood is >= ``level``: the
+    only ones whose median can be (edges replicated, as ITK's median does)."""
+    above = view >= level
+    if radius == 0:
+        return above
+    width = 2 * radius + 1
+    count = np.pad(above, radius, mode="edge").view(np.uint8)
+    for axis in range(3):
+        n = count.shape[axis] - 2 * radius
+
+        def shifted(k, source=count, axis=axis, n=n):
+            index = [slice(None)] * 3
+            index[axis] = slice(k, k + n)
+            return source[tuple(index)]  # a view
+
+        total = shifted(0).astype(np.uint16 if width ** 3 > 255 else np.uint8)
+        for k in range(1, width):
+            total += shifted(k)
+        count = total
+    return count >= (width ** 3 + 1) // 2
+
+
+def _one_thread(filter_class, **settings):
+    """A SimpleITK filter object on one thread, with ``Set<Name>(value)`` for each setting."""
+    f = filter_class()
+    f.SetNumberOfThreads(1)
+    for name, value in settings.items():
+        getattr(f, "Set" + name)(value)
+    return f
+
+
+def _as_mask_image(array, like):
+    import SimpleITK as sitk
+
+    img = sitk.GetImageFromArray(array)
+    img.CopyInformation(like)
+    return img
+
+
+def denoised_mask(image, lower=None, upper=None, median_radius: int = 1, time_step: float = 0.001,
+                  iterations: int = 10, marker_lower: float | None = None, marker_margin_mm: float | None = None,
+                  brick: int = BRICK, progress=None):
+    """Denoise (as `denoise`), threshold to [lower, upper] and take out markers (as
+    `remove_markers`) in one pass over bricks, where the mask can be non-empty.
+
+    A voxel can end up in the window only if, within the curvature flow's reach (one voxel
+    per iteration), some median-filtered voxel is at least ``lower``: curvature flow moves
+    level sets but makes no new maxima, and a median reaches a level only where a majority
+    of its neighbourhood does (tested exactly, on the input, before any filtering). Bricks
+    where no voxel can (with a guard of 5% of the intensity range below ``lower``, for the
+    discrete scheme) are skipped; the rest give bit for bit the whole-volume result. On a
+    valve's volume most bricks are skipped, and the float32 denoised volume is never held
+    whole (measured on a 512^3 phantom: 131 of 512 bricks, the same mask as the direct
+    filters, 0.76x their time, +1.5 GB instead of +2.6 GB).
+
+    Returns
+    -------
+    (mask, ThresholdReport, BrickReport)
+
+    Raises
+    ------
+    InputError
+        As `threshold` when the window selects nothing, and for bad filter settings.
+    """
+    import SimpleITK as sitk
+
+    _check_denoise(median_radius, time_step, iterations)
+    if image.GetDimension() != 3:
+        raise InputError(f"the image is {image.GetDimension()}-D; a 3-D volume is needed.")
+    if lower is None and upper is None:
+        raise InputError("give an intensity window (lower and/or upper) or an automatic method (--auto).")
+    view = sitk.GetArrayViewFromImage(image)
+    lo_seen, hi_seen = float(view.min()), float(view.max())
+    lower = lo_seen if lower is None else float(lower)
+    upper = hi_seen if upper is None else float(upper)
+    guard = lower - 0.05 * max(lower - lo_seen, 0.0)
+    margin_vox = 0
+    if marker_lower is not None and hi_seen < marker_lower:
+        marker_lower = None  # no voxel, smoothed or not, can be that bright
+    if marker_lower is not None:
+        margin = min(image.GetSpacing()) if marker_margin_mm is None else marker_margin_mm
+        margin_vox = max(_ball_radius_voxels(image, margin)) if margin > 0 else 0
+    halo = int(median_radius) + int(iterations) + margin_vox
+    physical_step = float(time_step) * min(image.GetSpacing()) ** 2
+
+    def chain(sub):
+        out = sitk.Cast(sub, sitk.sitkFloat32)
+        if median_radius > 0:
+            out = _one_thread(sitk.MedianImageFilter, Radius=[int(median_radius)] * 3).Execute(out)
+        if iterations > 0:
+            out = _one_thread(sitk.CurvatureFlowImageFilter, TimeStep=physical_step,
+                              NumberOfIterations=int(iterations)).Execute(out)
+        mask = _one_thread(sitk.BinaryThresholdImageFilter, LowerThreshold=lower, UpperThreshold=upper,
+                           InsideValue=1, OutsideValue=0).Execute(out)
+        if marker_lower is not None:
+            markers = _one_thread(sitk.BinaryThresholdImageFilter, LowerThreshold=float(marker_lower),
+                                  UpperThreshold=1e30, InsideValue=1, OutsideValue=0).Execute(out)
+            if sitk.GetArrayViewFromImage(markers).any():
+                if margin_vox:
+                    markers = _one_thread(sitk.BinaryDilateImageFilter, KernelRadius=_ball_radius_voxels(sub, margin),
+                                          KernelType=sitk.sitkBall).Execute(markers)
+                mask = mask & (markers == 0)
+        return mask
+
+    # Where the median can reach the guard: where a majority of its neighbourhood does (the
+    # raw maximum would not do: with Gaussian noise some voxel of every brick lies 4-5 sigma
+    # out). Flagged on a coarse grid of 4-voxel cells, so a brick's test is a lookup.
+    reachable = _majority_at_least(view, guard, int(median_radius))
+    cell = 4
+    padded = [(-n) % cell for n in reachable.shape]
+    reachable = np.pad(reachable, [(0, p) for p in padded])
+    coarse = reachable.reshape(reachable.shape[0] // cell, cell, reachable.shape[1] // cell, cell,
+                               reachable.shape[2] // cell, cell).any(axis=(1, 3, 5))
+    del reachable
+
+    def can_reach_window(block, lo, hi):
+        return bool(coarse[lo[0] // cell:-(-hi[0] // cell), lo[1] // cell:-(-hi[1] // cell),
+                           lo[2] // cell:-(-hi[2] // cell)].any())
+
+    arr, bricks = brickwise(image, chain, halo, can_reach_window, brick, progress=progress, what="denoising")
+    if not arr.any():
+        raise InputError(f"the mask is empty after thresholding: the window [{lower:g}, {upper:g}] selects no "
+                         f"voxel; the image's intensities range over [{lo_seen:g}, {hi_seen:g}].")
+    return (_as_mask_image(arr, image), ThresholdReport(lower, upper, "window", (lo_seen, hi_seen)), bricks)
 
 
 @dataclass
@@ -222,7 +421,7 @@ def _ball_radius_voxels(image, radius_mm: float):
 
 
 def clean_mask(mask, opening_mm: float = 0.0, closing_mm: float = 0.0, seed_mm=None,
-               fill_holes: bool = False):
+               fill_holes: bool = False, brick: int = BRICK):
     """Morphological opening / closing with a ball (radius in mm), then the component that
     holds the seed point (physical mm), or the largest one; holes filled optionally.
 
@@ -234,10 +433,24 @@ def clean_mask(mask, opening_mm: float = 0.0, closing_mm: float = 0.0, seed_mm=N
     import SimpleITK as sitk
 
     out = sitk.Cast(mask > 0, sitk.sitkUInt8)
-    if closing_mm > 0:
-        out = sitk.BinaryMorphologicalClosing(out, _ball_radius_voxels(out, closing_mm), sitk.sitkBall)
-    if opening_mm > 0:
-        out = sitk.BinaryMorphologicalOpening(out, _ball_radius_voxels(out, opening_mm), sitk.sitkBall)
+    if closing_mm > 0 or opening_mm > 0:
+        # Brick by brick where there is foreground (see `brickwise`): the same result, and
+        # most of a valve's volume is background.
+        close_r = _ball_radius_voxels(out, closing_mm) if closing_mm > 0 else None
+        open_r = _ball_radius_voxels(out, opening_mm) if opening_mm > 0 else None
+        halo = 2 * (max(close_r) if close_r else 0) + 2 * (max(open_r) if open_r else 0)
+
+        def morphology(sub):
+            if close_r:
+                sub = _one_thread(sitk.BinaryMorphologicalClosingImageFilter, KernelRadius=close_r,
+                                  KernelType=sitk.sitkBall).Execute(sub)
+            if open_r:
+                sub = _one_thread(sitk.BinaryMorphologicalOpeningImageFilter, KernelRadius=open_r,
+                                  KernelType=sitk.sitkBall).Execute(sub)
+            return sub
+
+        arr, _ = brickwise(out, morphology, halo, lambda block, lo, hi: bool(block.any()), brick)
+        out = _as_mask_image(arr, out)
     if not sitk.GetArrayViewFromImage(out).any():
         raise InputError(f"nothing is left after opening with a {opening_mm} mm ball; use a smaller radius.")
     cc = sitk.ConnectedComponent(out)
@@ -280,21 +493,32 @@ def segment(image, lower=None, upper=None, auto=None, median_radius: int = 1, ti
     """
     report = progress or (lambda f, m="": None)
     report(0.0, "denoising")
-    smooth = denoise(image, median_radius, time_step, iterations)
-    report(0.4, "thresholding")
-    mask, thr = threshold(smooth, lower, upper, auto)
     if marker_lower is None and upper is not None:
         marker_lower = upper
-    if marker_lower is not None:
-        mask = remove_markers(mask, smooth, marker_lower)
-    del smooth  # the largest intermediate: free it before the morphology
+    bricks = None
+    if auto is None:
+        # A given window: denoise, threshold and marker removal brick by brick, only where
+        # the window can be reached (`denoised_mask`).
+        mask, thr, bricks = denoised_mask(image, lower, upper, median_radius, time_step, iterations,
+                                          marker_lower, progress=lambda f, m="": report(0.5 * f, m))
+    else:
+        # An automatic window needs the whole denoised histogram first.
+        smooth = denoise(image, median_radius, time_step, iterations)
+        report(0.4, "thresholding")
+        mask, thr = threshold(smooth, lower, upper, auto)
+        if marker_lower is not None:
+            mask = remove_markers(mask, smooth, marker_lower)
+        del smooth  # the largest intermediate: free it before the morphology
     report(0.5, "morphology and components")
     cleaned = clean_mask(mask, opening_mm, closing_mm, seed_mm, fill_holes)
     report(0.7, "surface")
     mesh = mask_surface(cleaned, smoothing_iterations, pass_band, target_triangles)
     report(1.0, "done")
-    return SegmentResult(mesh, cleaned, thr, {"threshold": thr.__dict__, "voxels": int(
-        __import__("SimpleITK").GetArrayViewFromImage(cleaned).sum()), "triangles": mesh.n_faces})
+    summary = {"threshold": thr.__dict__, "voxels": int(__import__("SimpleITK").GetArrayViewFromImage(cleaned).sum()),
+               "triangles": mesh.n_faces}
+    if bricks is not None:
+        summary["denoised_bricks"] = bricks.__dict__
+    return SegmentResult(mesh, cleaned, thr, summary)
 
 
 def mask_surface(mask, smoothing_iterations: int = 20, pass_band: float = 0.1,

@@ -313,7 +313,7 @@ def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_p
 
 
 def cap_tips(mesh: Mesh, sq: Superquadric, curve: np.ndarray, cap_faces: np.ndarray,
-             window_mm: float | None = None) -> np.ndarray:
+             window_mm: float | None = None, max_points: int = 512) -> np.ndarray:
     """Move each point of a rough rim curve to the tip of the rounded cap around it.
 
     The tip is where the surface normal is perpendicular to the superquadric normal ``n``:
@@ -333,12 +333,17 @@ def cap_tips(mesh: Mesh, sq: Superquadric, curve: np.ndarray, cap_faces: np.ndar
     window_mm : float, optional
         Radius of the neighbourhood used for each point; default 4 mean edge lengths of the
         cap triangles, at least 1 mm.
+    max_points : int
+        At most this many curve points (evenly spread) are fitted and returned: the rims
+        are low-passed afterwards, so more would only cost time on dense meshes.
     """
     from scipy.spatial import cKDTree
 
     curve = np.asarray(curve, float)
     if len(curve) < 3 or not cap_faces.any():
         return curve
+    if len(curve) > max_points:
+        curve = curve[np.linspace(0, len(curve) - 1, max_points).round().astype(int)]
     cap_vertices = np.unique(mesh.faces[cap_faces].ravel())
     pts = mesh.points[cap_vertices]
     if window_mm is None:
@@ -363,10 +368,13 @@ def cap_tips(mesh: Mesh, sq: Superquadric, curve: np.ndarray, cap_faces: np.ndar
             continue
         rel = pts[idx] - curve[k]
         u, v, w = rel @ t_u[k], rel @ n[k], rel @ t_w[k]
-        weight = np.sqrt(np.exp(-0.5 * (w / sigma_w) ** 2))
-        design = np.stack([np.ones_like(u), v, v * v, w, w * w, v * w], 1)
-        coef = np.linalg.lstsq(design * weight[:, None], u * weight, rcond=None)[0]
-        a, b, c = coef[:3]
+        weight = np.exp(-0.5 * (w / sigma_w) ** 2)
+        design = np.stack([np.ones_like(u), v, v * v, w, w * w, v * w])
+        weighted = design * weight
+        try:
+            a, b, c = np.linalg.solve(weighted @ design.T, weighted @ u)[:3]
+        except np.linalg.LinAlgError:
+            continue
         if abs(c) < 1e-9:
             continue
         v_tip = -b / (2 * c)
@@ -374,7 +382,7 @@ def cap_tips(mesh: Mesh, sq: Superquadric, curve: np.ndarray, cap_faces: np.ndar
             continue
         u_tip = a - b * b / (4 * c)
         # A cap bulges outwards: the tip is the extreme of u, on the side the cap faces.
-        if np.sign(u_tip - np.median(u)) != -np.sign(c) or abs(u_tip) > window_mm:
+        if np.sign(u_tip - u.mean()) != -np.sign(c) or abs(u_tip) > window_mm:
             continue
         out[k] = curve[k] + u_tip * t_u[k] + v_tip * n[k]
     return out

@@ -36,6 +36,23 @@ def test_phantom_image_to_one_clean_surface(phantom_case):
     assert res.threshold.method == "window" and res.threshold.lower == 500
 
 
+def test_bricks_give_the_whole_volume_result_and_skip_background(phantom_case):
+    ph, pim, _ = phantom_case
+    image = pim.image
+    whole, _ = imaging.threshold(imaging.denoise(image, 1, 0.0625, 5), 500, 1750)
+    whole = imaging.remove_markers(whole, imaging.denoise(image, 1, 0.0625, 5), 1750)
+    bricked, report, bricks = imaging.denoised_mask(image, 500, 1750, 1, 0.0625, 5, marker_lower=1750, brick=16)
+    assert np.array_equal(sitk.GetArrayViewFromImage(bricked), sitk.GetArrayViewFromImage(whole))
+    assert bricked.GetSpacing() == image.GetSpacing() and bricked.GetOrigin() == image.GetOrigin()
+    assert 0 < bricks.processed < 0.8 * bricks.total and report.lower == 500
+    # morphology by bricks (with foreground) equals the whole-volume filters
+    direct = sitk.BinaryMorphologicalOpening(sitk.BinaryMorphologicalClosing(whole, [2, 2, 2], sitk.sitkBall),
+                                             [1, 1, 1], sitk.sitkBall)
+    direct = sitk.RelabelComponent(sitk.ConnectedComponent(direct), sortByObjectSize=True) == 1
+    ours = imaging.clean_mask(whole, opening_mm=0.25, closing_mm=0.5, brick=16)
+    assert np.array_equal(sitk.GetArrayViewFromImage(ours), sitk.GetArrayViewFromImage(direct))
+
+
 def test_segmented_phantom_thickness_within_a_voxel(phantom_case):
     from test_model import truth_thickness_and_medial_error
 

@@ -45,8 +45,11 @@ def ours():
                            marker_lower=None)
 
 
+direct_mask = [None]
+
+
 def direct():
-    """The same filters, called directly (the baseline for overhead)."""
+    """The same filters, called directly on the whole volume (the baseline for overhead)."""
     from vtkmodules.util import numpy_support as ns
     from vtkmodules.vtkCommonDataModel import vtkImageData
     from vtkmodules.vtkFiltersCore import vtkFlyingEdges3D, vtkQuadricDecimation, vtkWindowedSincPolyDataFilter
@@ -56,6 +59,7 @@ def direct():
     msk = sitk.BinaryThreshold(img, 500, 1e9, 1, 0)
     msk = sitk.BinaryMorphologicalOpening(msk, [1, 1, 1], sitk.sitkBall)
     msk = sitk.RelabelComponent(sitk.ConnectedComponent(msk), sortByObjectSize=True) == 1
+    direct_mask[:] = [msk]
     a = np.pad(sitk.GetArrayViewFromImage(msk).astype(np.uint8), 1)
     vi = vtkImageData()
     vi.SetDimensions(a.shape[2], a.shape[1], a.shape[0])
@@ -79,6 +83,11 @@ def direct():
 
 a, b = compare(f"image chain, {N}^3", ours, direct, repeat=1)
 volume_mb = N ** 3 * 4 / 2**20
-print(f"  ours: {a.result.mesh.n_faces} triangles, closed {a.result.mesh.is_closed()}")
+print(f"  ours: {a.result.mesh.n_faces} triangles, closed {a.result.mesh.is_closed()}; denoised bricks "
+      f"{a.result.report['denoised_bricks']}")
+import SimpleITK as sitk  # noqa: E402
+
+same = np.array_equal(sitk.GetArrayViewFromImage(a.result.mask), sitk.GetArrayViewFromImage(direct_mask[0]))
+print(f"  final mask identical to the direct filters' mask: {same}")
 print(f"  targets: < 90 s (measured {a.median_s:.1f} s), peak < 4x volume = {4 * volume_mb:.0f} MB "
       f"(measured +{a.peak_mb:.0f} MB over the input), overhead < 1.3x (measured {a.median_s / b.median_s:.2f}x)")

@@ -21,6 +21,6 @@ ph = mg.make_phantom(**resolution_for(n))
 mesh = ph.mesh
 print(f"phantom: {mesh.n_faces} triangles")
 sq, _ = fit(mesh.points, mesh.vertex_areas(), mode="free", refine="radial")
-report_single(f"partition of {mesh.n_faces} triangles", lambda: partition(mesh, sq), repeat=1, limit_s=3.0)
+report_single(f"partition of {mesh.n_faces} triangles", lambda: partition(mesh, sq), repeat=3, limit_s=3.0)
 report_single(f"analyze of {mesh.n_faces} triangles", lambda: mg.analyze(mesh), repeat=1,
               limit_s=15.0, limit_mb=2500)
