@@ -185,6 +185,8 @@ def test_real_closed_valve_leaflets_partitioned_and_fused_refused(mvtool):
         assert np.median(d) <= 2 * voxel
         if name == "gt":
             assert d.mean() <= 2 * voxel
+        # a closed valve: the free edge is where the leaflet lies against the other one
+        assert cKDTree(others).query(part.free_edge)[0].mean() < 1.5
     fused_mask = sitk.Cast((image >= 2) & (image <= 3), sitk.sitkUInt8)
     fused = imaging.mask_surface(fused_mask).split_components()[0]
     with pytest.raises(mg.MeshError, match="genus"):
