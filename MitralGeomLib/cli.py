@@ -78,7 +78,7 @@ def _run_analysis(meshes, out, settings, overwrite: bool, level=None) -> int:
     model.save(out, overwrite=overwrite, extra=extra)
     meas = model.measurements()
     print(f"wrote the valve model and report to {out}")
-    for k in ("Annulus perimeter", "Commissural width", "AP distance", "Annulus height", "Mean thickness"):
+    for k in ("Annulus circumference (3D)", "AL-PM distance", "A-P distance", "Annulus height", "Mean thickness"):
         if k in meas:
             print(f"  {k:<20} {meas[k]:8.3f} {model.units(k)}")
     return EXIT_OK

@@ -1,6 +1,14 @@
-"""Valve measurements: annulus ring, leaflet areas, rims (mm, mm^2).
+"""Valve measurements: annulus ring, leaflet areas, rims (mm, mm*mm).
 
-Names follow the Metric / Value / Unit form of SlicerHeart's valve quantification tables.
+Where SlicerHeart's mitral valve preset (Valve Quantification, ``MeasurementPresetMitralValve``
+and its base ``MeasurementPreset``) reports the same quantity, the metric name and unit are
+its own: "Annulus circumference (3D)", "A-P distance", "AL-PM distance", "Annulus height",
+"Annulus area (2D)" / "(3D)", "Leaflet area (atrial) - <segment> (3D)", areas in mm*mm.
+Two definitions differ: SlicerHeart takes A-P and AL-PM between annulus points it places
+(or the user moves), here they are the ring's extents through its centroid along the valve
+frame's y and x axes; and its 3-D annulus area is a thin-plate "soap bubble", here a
+minimal surface. Metrics it does not have (free edge, AHCWR, leaflet length, thickness)
+keep descriptive names.
 """
 
 from __future__ import annotations
@@ -13,17 +21,17 @@ from .errors import InputError
 
 #: Metric name -> unit, in report order.
 UNITS = {
-    "Annulus perimeter": "mm",
-    "Annulus area (3D)": "mm2",
-    "Annulus area (2D)": "mm2",
-    "AP distance": "mm",
-    "Commissural width": "mm",
+    "Annulus circumference (3D)": "mm",
+    "Annulus area (3D)": "mm*mm",
+    "Annulus area (2D)": "mm*mm",
+    "A-P distance": "mm",
+    "AL-PM distance": "mm",
     "Annulus height": "mm",
     "AHCWR": "%",
     "Free edge length": "mm",
-    "Leaflet area": "mm2",
-    "Anterior leaflet area": "mm2",
-    "Posterior leaflet area": "mm2",
+    "Leaflet area (atrial) - all (3D)": "mm*mm",
+    "Leaflet area (atrial) - anterior (3D)": "mm*mm",
+    "Leaflet area (atrial) - posterior (3D)": "mm*mm",
     "Mean leaflet length": "mm",
     "Mean thickness": "mm",
     "Thickness SD": "mm",
@@ -139,7 +147,7 @@ def minimal_surface_area(ring: np.ndarray, n_rings: int = 24, iterations: int = 
 
 
 def ring_measurements(ring: np.ndarray, frame: np.ndarray | None = None, n: int = 720) -> dict:
-    """Annulus metrics from an ordered closed curve (mm, mm^2, % for AHCWR).
+    """Annulus metrics from an ordered closed curve (mm, mm*mm, % for AHCWR).
 
     Parameters
     ----------
@@ -150,9 +158,9 @@ def ring_measurements(ring: np.ndarray, frame: np.ndarray | None = None, n: int 
     Returns
     -------
     dict
-        perimeter, 2-D area on the best-fit plane, 3-D minimal-surface area, AP distance
-        and commissural width through the ring's centroid, annulus (saddle) height along the
-        plane normal, and AHCWR = height / commissural width.
+        circumference, 2-D area on the best-fit plane, 3-D minimal-surface area, A-P
+        distance and AL-PM (commissural) distance through the ring's centroid, annulus
+        (saddle) height along the plane normal, and AHCWR = height / AL-PM distance.
     """
     ring = np.asarray(ring, float)
     if ring.ndim != 2 or ring.shape[1] != 3 or len(ring) < 4:
@@ -172,11 +180,11 @@ def ring_measurements(ring: np.ndarray, frame: np.ndarray | None = None, n: int 
     ap = _extent_through_centre(loc[:, :2], 1)
     height = float(np.ptp(heights))
     return {
-        "Annulus perimeter": polyline_length(ring),
+        "Annulus circumference (3D)": polyline_length(ring),
         "Annulus area (2D)": float(area_2d),
         "Annulus area (3D)": minimal_surface_area(resample_closed(ring, 180)),
-        "AP distance": ap,
-        "Commissural width": cw,
+        "A-P distance": ap,
+        "AL-PM distance": cw,
         "Annulus height": height,
         "AHCWR": 100.0 * height / cw if cw > 0 else float("nan"),
     }
@@ -195,9 +203,9 @@ def partition_measurements(part) -> dict:
     out["Free edge length"] = polyline_length(part.free_edge, closed=closed)
     atrial = part.atrial[0]
     areas = atrial.face_areas()
-    out["Leaflet area"] = float(areas.sum())
+    out["Leaflet area (atrial) - all (3D)"] = float(areas.sum())
     if part.frame is not None:
         y = part.frame.to_local(atrial.face_centroids())[:, 1]
-        out["Anterior leaflet area"] = float(areas[y > 0].sum())
-        out["Posterior leaflet area"] = float(areas[y <= 0].sum())
+        out["Leaflet area (atrial) - anterior (3D)"] = float(areas[y > 0].sum())
+        out["Leaflet area (atrial) - posterior (3D)"] = float(areas[y <= 0].sum())
     return out

@@ -450,83 +450,38 @@ def _folded_fraction(mesh: Mesh, labels: np.ndarray, eta, omega, sample, face_ar
 
 def _split_leaflet_rim(loop, vertex_radius, vertex_omega, points=None, neighbours=None,
                        commissure_margin: float = 0.08):
-    """Cut one leaflet's rim loop into its annulus and free-edge arcs.
-
-    With the other leaflets given and a long stretch of the rim against them (a closed
-    valve's coaptation), the free edge is that stretch and the annulus the rest: the loop is
-    cut where its distance to them, clipped at 3 mm, changes level (the best two-arc
-    piecewise-constant fit). Otherwise it is cut at the loop's omega extremes, and the free
-    edge is the arc nearer the other leaflets (or, alone, the inner arc). The commissural
-    ends (``commissure_margin`` of each arc's length, or of the omega range) are left out.
-    """
+    """Cut one leaflet's rim loop at its two omega extremes (the commissural edges)."""
+    w = np.unwrap(vertex_omega[loop])
+    i0, i1 = int(np.argmin(w)), int(np.argmax(w))
     n = len(loop)
-
-    def arcs(i0, i1):
-        return (loop[np.arange(i0, i0 + ((i1 - i0) % n) + 1) % n],
-                loop[np.arange(i1, i1 + ((i0 - i1) % n) + 1) % n])
-
-    ann = fre = None
-    distance = None
+    arc1 = loop[np.arange(i0, i0 + ((i1 - i0) % n) + 1) % n]
+    arc2 = loop[np.arange(i1, i1 + ((i0 - i1) % n) + 1) % n]
+    # The free edge is the arc nearer the other leaflets (a closed valve's leaflets meet at
+    # their free edges); alone, the annulus is the outer arc, farther from the valve axis.
     if neighbours is not None and len(neighbours):
         from scipy.spatial import cKDTree
 
-        distance = dict(zip(loop.tolist(), cKDTree(neighbours).query(points[loop])[0].tolist()))
-        clipped = np.minimum([distance[v] for v in loop.tolist()], 3.0)
-        arc1, arc2 = arcs(*_two_level_cut(clipped))
-        near, far = (arc1, arc2) if np.mean([distance[v] for v in arc1.tolist()]) < np.mean(
-            [distance[v] for v in arc2.tolist()]) else (arc2, arc1)
-        # Coaptation: a long stretch of the rim lies against the other leaflets (closed
-        # valve). Leaflets of an open valve only touch at their commissures: cut as alone.
-        if len(near) >= 0.25 * n and np.median([distance[v] for v in near.tolist()]) < 1.0 <= np.median(
-                np.minimum([distance[v] for v in far.tolist()], 3.0)):
-            ann, fre = far, near
+        tree = cKDTree(neighbours)
+        annulus_first = tree.query(points[arc1])[0].mean() >= tree.query(points[arc2])[0].mean()
+    else:
+        annulus_first = vertex_radius[arc1].mean() >= vertex_radius[arc2].mean()
+    if annulus_first:
+        ann, fre = arc1, arc2
+    else:
+        ann, fre = arc2, arc1
+    # Leave out the commissural edges: the parts of each arc within a few percent of the
+    # leaflet's omega extremes, where the rim runs from the annulus down to the free edge.
+    lo, hi = w.min(), w.max()
+    margin = commissure_margin * (hi - lo)
+    w_of = dict(zip(loop.tolist(), w.tolist()))
 
-            def trim(arc):
-                # the commissural ends: a fraction of each arc's length
-                s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(points[arc], axis=0), axis=1))]
-                keep = (s > commissure_margin * s[-1]) & (s < (1 - commissure_margin) * s[-1])
-                return arc[keep] if keep.sum() >= 2 else arc
-    if ann is None:
-        w = np.unwrap(vertex_omega[loop])
-        arc1, arc2 = arcs(int(np.argmin(w)), int(np.argmax(w)))
-        # The free edge is the arc nearer the other leaflets; alone, the annulus is the
-        # outer arc, farther from the valve axis.
-        if distance is not None:
-            first_is_annulus = np.mean([distance[v] for v in arc1.tolist()]) >= np.mean(
-                [distance[v] for v in arc2.tolist()])
-        else:
-            first_is_annulus = vertex_radius[arc1].mean() >= vertex_radius[arc2].mean()
-        ann, fre = (arc1, arc2) if first_is_annulus else (arc2, arc1)
-        lo, hi = w.min(), w.max()
-        margin = commissure_margin * (hi - lo)
-        w_of = dict(zip(loop.tolist(), w.tolist()))
-
-        def trim(arc):
-            # the commissural ends: within a few percent of the leaflet's omega extremes
-            wa = np.array([w_of[v] for v in arc.tolist()])
-            keep = (wa > lo + margin) & (wa < hi - margin)
-            return arc[keep] if keep.sum() >= 2 else arc
+    def trim(arc):
+        wa = np.array([w_of[v] for v in arc.tolist()])
+        keep = (wa > lo + margin) & (wa < hi - margin)
+        return arc[keep] if keep.sum() >= 2 else arc
 
     return (_orient_and_start(trim(ann), vertex_omega, False),
             _orient_and_start(trim(fre), vertex_omega, False))
-
-
-def _two_level_cut(values: np.ndarray, max_points: int = 720) -> tuple[int, int]:
-    """Indices (i0, i1) cutting a closed sequence into the two arcs [i0, i1) and [i1, i0)
-    that are best described by one level each (least squares)."""
-    n = len(values)
-    step = max(1, int(np.ceil(n / max_points)))
-    v = values[::step]
-    m = len(v)
-    c1 = np.r_[0.0, np.cumsum(v)]
-    c2 = np.r_[0.0, np.cumsum(v * v)]
-    a, b = np.triu_indices(m, 1)  # arc [a, b) against the rest
-    k = b - a
-    s1, s2 = c1[b] - c1[a], c2[b] - c2[a]
-    r1, r2 = c1[-1] - s1, c2[-1] - s2
-    sse = (s2 - s1 ** 2 / k) + (r2 - r1 ** 2 / np.maximum(m - k, 1))
-    best = int(np.argmin(sse))
-    return int(a[best]) * step, int(b[best]) * step % n
 
 
 def _rims_of_open_surface(mesh, loops, rim_loops, vertex_eta, vertex_omega):

@@ -183,7 +183,7 @@ def test_demo_writes_report_and_figures(tmp_path):
             "ventricular.vtp", "deviation_maps.png", "power_spectrum.png", "thickness_map.png",
             "thickness_3d.png", "partition.png", "reconstruction_error.png"} <= names
     html = (out / "report.html").read_text()
-    assert "Annulus perimeter" in html and "thickness_3d.png" in html
+    assert "Annulus circumference (3D)" in html and "thickness_3d.png" in html
     rep = json.loads((out / "report.json").read_text())
     assert rep["measurements"]["Mean thickness"]["unit"] == "mm"
 
