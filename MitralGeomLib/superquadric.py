@@ -18,6 +18,7 @@ coordinates (z = valve axis, atrium up). Lengths are in mm.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -445,6 +446,7 @@ class FitReport:
     n_points: int
     n_fit_points: int  # points in the subsample used for the multi-start
     flipped_to_atrium_up: bool = False
+    start: dict | None = None  # the chosen starting superquadric (`Superquadric.parameters`), before any solve
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -466,26 +468,33 @@ def _robust_cost(r, loss, f_scale):
     return 0.5 * f_scale ** 2 * float(np.sum(_LOSSES[loss][0]((r / f_scale) ** 2)))
 
 
-def _normal_equations(model: "_Model", p, X, sqrt_w, loss="linear", f_scale=1.0, block=None):
+def _normal_equations(model: "_Model", p, X, sqrt_w, loss="linear", f_scale=1.0, block=None, dtype=np.float64):
     """Cost, J^T W J and J^T W r on all points, a block at a time (no (N, P) Jacobian is
     kept); W holds the robust loss' weights rho'((r / f_scale)^2) (iteratively reweighted
     Gauss-Newton for the robust losses). Two threads over the blocks were slower (the GIL
-    between numpy's many short loops)."""
+    between numpy's many short loops).
+
+    With ``dtype=np.float32`` the residuals and Jacobian are computed in single precision
+    (1.6x faster) and summed in double: the cost is then good to ~1e-9 relative (rounding
+    errors of a million residuals average out), J^T J to ~1e-5, enough for a Gauss-Newton
+    model whose steps are accepted on that cost.
+    """
     n = model.n_params()
     block = block or _BLOCK
     JtJ, Jtr, cost = np.zeros((n, n)), np.zeros(n), 0.0
     for start in range(0, len(X), block):
         sl = slice(start, start + block)
-        r, J = model.residuals(p, X[sl], sqrt_w[sl], jac=True)
+        r, J = model.residuals(p, X[sl], sqrt_w[sl], jac=True, dtype=dtype)
         Jt = J.T  # contiguous rows
+        r = r.astype(np.float64, copy=False)
         cost += _robust_cost(r, loss, f_scale)
         if loss != "linear":
             weight = _LOSSES[loss][1]((r / f_scale) ** 2)
-            JtJ += (Jt * weight) @ Jt.T
-            Jtr += Jt @ (weight * r)
+            JtJ += (Jt * weight.astype(Jt.dtype)) @ Jt.T
+            Jtr += Jt.astype(np.float64, copy=False) @ (weight * r)
         else:
             JtJ += Jt @ Jt.T
-            Jtr += Jt @ r
+            Jtr += Jt.astype(np.float64, copy=False) @ r
     return cost, JtJ, Jtr
 
 
@@ -505,7 +514,8 @@ def _polish_all_points(model: "_Model", p, X, sqrt_w, lo, hi, max_steps: int, lo
     """
     p = np.clip(np.asarray(p, float), lo, hi)
     lam = 1e-6
-    cost, A, g = _normal_equations(model, p, X, sqrt_w, loss, f_scale)
+    X, sqrt_w = np.asarray(X, np.float32), np.asarray(sqrt_w, np.float32)  # see `_normal_equations`
+    cost, A, g = _normal_equations(model, p, X, sqrt_w, loss, f_scale, dtype=np.float32)
     status = f"stopped after {max_steps} Gauss-Newton step(s) on all points"
     steps = 0
     for steps in range(1, max_steps + 1):
@@ -517,7 +527,7 @@ def _polish_all_points(model: "_Model", p, X, sqrt_w, lo, hi, max_steps: int, lo
         # as dear as an accepted one) the polish ends.
         for _ in range(3):
             trial = np.clip(p - np.linalg.solve(A + lam * np.diag(d), g), lo, hi)
-            trial_cost, trial_A, trial_g = _normal_equations(model, trial, X, sqrt_w, loss, f_scale)
+            trial_cost, trial_A, trial_g = _normal_equations(model, trial, X, sqrt_w, loss, f_scale, dtype=np.float32)
             if trial_cost < cost:
                 break
             log.debug("polish: step rejected at lambda %.1e", lam)
@@ -583,41 +593,45 @@ class _Model:
         a1, a2, a3, e1, e2, theta, centre, alpha, beta = self.unpack(p)
         return Superquadric(a1, a2, a3, e1, e2, theta, centre, self.tilt(alpha, beta))
 
-    def residuals(self, p, X, sqrt_w, jac: bool = False):
+    def residuals(self, p, X, sqrt_w, jac: bool = False, dtype=np.float64):
         """Weighted residuals (N,) and, with ``jac``, their Jacobian (N, n_params).
 
         The Jacobian is built one parameter per contiguous row and returned transposed (a
         Fortran-ordered view): column-wise writes into an (N, 11) array were most of the
         cost on a million points. Large inputs go through in blocks, so the forty-odd
         temporaries stay in cache instead of being fresh, page-faulting arrays each time.
+        ``dtype=np.float32`` computes in single precision (2-3x faster per operation), for
+        Gauss-Newton models whose steps are then accepted on double-precision objectives.
         """
-        X = np.asarray(X, float)
+        X = np.asarray(X, dtype)
         n = len(X)
         if n > 2 * _BLOCK:
-            r = np.empty(n)
-            Jt = np.empty((self.n_params(), n)) if jac else None
+            r = np.empty(n, dtype)
+            Jt = np.empty((self.n_params(), n), dtype) if jac else None
             for start in range(0, n, _BLOCK):
                 block = slice(start, min(start + _BLOCK, n))
-                out = self.residuals(p, X[block], sqrt_w[block], jac)
+                out = self.residuals(p, X[block], sqrt_w[block], jac, dtype)
                 if jac:
                     r[block], Jt[:, block] = out[0], out[1].T
                 else:
                     r[block] = out
             return (r, Jt.T) if jac else r
         a1, a2, a3, e1, e2, theta, centre, alpha, beta = self.unpack(p)
+        # Python floats mix with arrays of either precision without promoting them.
+        a1, a2, a3, e1, e2, theta, alpha, beta = (float(v) for v in (a1, a2, a3, e1, e2, theta, alpha, beta))
         rx, ry = _axis_rotation(0, alpha), _axis_rotation(1, beta)
         rz = rotation_z(theta)
         M = self.base @ rx @ ry @ rz
-        local = M.T @ X.T  # (3, N): one contiguous row per local coordinate
-        local -= (M.T @ centre)[:, None]
+        local = M.T.astype(dtype) @ X.T  # (3, N): one contiguous row per local coordinate
+        local -= (M.T @ centre).astype(dtype)[:, None]
         x, y, z = local
-        tiny = 1e-300
+        tiny = float(np.finfo(dtype).tiny)
         ax = np.maximum(np.abs(x), tiny)
         ay = np.maximum(np.abs(y), tiny)
         az = np.maximum(np.abs(z), tiny)
-        lx = np.log(ax) - np.log(a1)
-        ly = np.log(ay) - np.log(a2)
-        lz = np.log(az) - np.log(a3)
+        lx = np.log(ax) - math.log(a1)
+        ly = np.log(ay) - math.log(a2)
+        lz = np.log(az) - math.log(a3)
         A = np.exp((2 / e2) * lx)
         B = np.exp((2 / e2) * ly)
         S = A + B
@@ -633,16 +647,16 @@ class _Model:
         else:
             Fe = np.exp(e1 * lF)  # F^e1
             core = Fe - 1.0
-            K = np.sqrt(a1 * a2) * a3 ** (1 / e1) if self.objective == "thesis" else np.sqrt(a1 * a2 * a3)
+            K = math.sqrt(a1 * a2) * a3 ** (1 / e1) if self.objective == "thesis" else math.sqrt(a1 * a2 * a3)
             r = K * core
-        r *= sqrt_w
+        r *= np.asarray(sqrt_w, dtype)
         if not jac:
             return r
-        Jt = np.empty((self.n_params(), len(x)))
+        Jt = np.empty((self.n_params(), len(x)), dtype)
         Gp = (e2 / e1) * G / S  # dG/dS
         GpA, GpB = Gp * A, Gp * B
         # dF/dL, with A/x written as A/|x| sgn(x) and |x| kept off zero
-        dF_dL = np.empty((3, len(x)))
+        dF_dL = np.empty((3, len(x)), dtype)
         np.copysign((2 / e2) * GpA / ax, x, out=dF_dL[0])
         np.copysign((2 / e2) * GpB / ay, y, out=dF_dL[1])
         np.copysign((2 / e1) * C / az, z, out=dF_dL[2])
@@ -660,7 +674,7 @@ class _Model:
         else:
             dr_dF = K * e1 * Fe / F
             if self.objective == "thesis":
-                dK = (K / (2 * a1), K / (2 * a2), K / (e1 * a3), -K * np.log(a3) / e1 ** 2)
+                dK = (K / (2 * a1), K / (2 * a2), K / (e1 * a3), -K * math.log(a3) / e1 ** 2)
             else:
                 dK = (K / (2 * a1), K / (2 * a2), K / (2 * a3), 0.0)
             Jt[0] = dr_dF * GpA * (-(2 / e2) / a1) + dK[0] * core
@@ -673,9 +687,9 @@ class _Model:
         # each angle turns L about a fixed axis w_k: dL/dk = w_k x L, so
         # dr/dk = dr_dL . (w_k x L) = w_k . (L x dr_dL), one cross product for all angles.
         if self.mode == "thesis":
-            np.matmul(-M[2], dr_dL, out=Jt[6])
+            np.matmul(-M[2].astype(dtype), dr_dL, out=Jt[6])
         else:
-            np.matmul(-M, dr_dL, out=Jt[6:9])
+            np.matmul(-M.astype(dtype), dr_dL, out=Jt[6:9])
         dx, dy, dz = dr_dL
         moment = np.empty_like(dr_dL)  # L x dr_dL (np.cross is several times slower here)
         np.subtract(y * dz, z * dy, out=moment[0])
@@ -686,13 +700,13 @@ class _Model:
         if self.mode == "free":
             ryz = ry @ rz
             turns += [ryz.T @ (_d_axis_rotation(0, alpha).T @ rx) @ ryz, rz.T @ (_d_axis_rotation(1, beta).T @ ry) @ rz]
-        axes = np.array([[k[2, 1], k[0, 2], k[1, 0]] for k in turns])
+        axes = np.array([[k[2, 1], k[0, 2], k[1, 0]] for k in turns], dtype)
         if self.mode == "free":
             pose_rows = axes @ moment
             Jt[5], Jt[9], Jt[10] = pose_rows
         else:
             Jt[5] = axes[0] @ moment
-        Jt *= sqrt_w
+        Jt *= np.asarray(sqrt_w, dtype)
         return r, Jt.T
 
     def bounds(self, scale):
@@ -749,9 +763,14 @@ def _initial_guess(model: _Model, X: np.ndarray, w: np.ndarray, centre_xy=None):
 
 
 def _weighted_subsample(n: int, w: np.ndarray, k: int, rng) -> np.ndarray:
+    """``k`` indices drawn with probability proportional to ``w``, with replacement: with unit
+    weights the subsample's objective is then an unbiased estimate of the weighted one. (Drawn
+    without replacement the heavy points saturate, and the larger the subsample the closer
+    its objective comes to the unweighted one: a 300,000-of-1,000,000 subsample fit the
+    phantom's objective 1.4% worse than a 20,000 one.)"""
     if n <= k:
         return np.arange(n)
-    return np.sort(rng.choice(n, size=k, replace=False, p=w / w.sum()))
+    return np.sort(rng.choice(n, size=k, replace=True, p=w / w.sum()))
 
 
 def fit(points, weights=None, mode: str = "free", objective: str = "thesis", loss: str = "linear",
@@ -917,16 +936,18 @@ def _fit(points, weights, *, mode, objective, loss, f_scale, atrial_direction, m
         results = []
         for model, p0 in candidates:
             res = solve(model, p0, Xs[quick], ws[quick], 12, "linear", tight=False)
-            results.append((_rms_radial(model.superquadric(res.x), Xs[quick]), model, res.x))
+            results.append((_rms_radial(model.superquadric(res.x), Xs[quick]), model, res.x, p0))
         results.sort(key=lambda t: t[0])
         finished = []
-        for _, model, p0 in results[:3]:
-            res = solve(model, p0, Xs[quick], ws[quick], 30, "linear", tight=False)
-            finished.append((_rms_radial(model.superquadric(res.x), Xs[quick]), model, res.x))
+        for _, model, p1, p0 in results[:3]:
+            res = solve(model, p1, Xs[quick], ws[quick], 30, "linear", tight=False)
+            finished.append((_rms_radial(model.superquadric(res.x), Xs[quick]), model, res.x, p0))
         finished.sort(key=lambda t: t[0])
-        _, model, p = finished[0]
+        _, model, p, p_start = finished[0]
     else:
         model, p = candidates[0]
+        p_start = p
+    start = model.superquadric(p_start).parameters()
     final_on_subsample = not (polish and len(sub) < len(X))
     # On a subsample that the polish will finish, 200 evaluations at 1e-10 are plenty; the
     # thesis' limits (1000 evaluations, 1e-15) apply to the final solve.
@@ -972,7 +993,7 @@ def _fit(points, weights, *, mode, objective, loss, f_scale, atrial_direction, m
     report = FitReport(mode, objective, loss, objective_value,
                        float(np.sqrt(np.average(radial ** 2, weights=w))),
                        float(np.quantile(np.abs(radial), 0.95)), int(nfev), str(status),
-                       len(candidates), len(X), len(sub), flipped)
+                       len(candidates), len(X), len(sub), flipped, start)
     return sq, report
 
 

@@ -18,7 +18,7 @@ from harness import compare, report_single  # noqa: E402
 
 import MitralGeomLib as mg  # noqa: E402
 from MitralGeomLib.phantom import resolution_for  # noqa: E402
-from MitralGeomLib.superquadric import _Model, fit  # noqa: E402
+from MitralGeomLib.superquadric import Superquadric, _Model, fit  # noqa: E402
 
 n_vertices = int(sys.argv[1]) if len(sys.argv) > 1 else 1_000_000
 ph = mg.make_phantom(**resolution_for(2 * n_vertices), transform="random", seed=3)
@@ -27,31 +27,39 @@ print(f"phantom: {len(X)} vertices")
 
 ours = lambda: fit(X, w, mode="free")  # noqa: E731
 sq, rep = ours()
-# Baseline: the same objective, started in the pose our multi-start picked with the sizes
-# and exponents moved 5% off our optimum (it has no multi-start of its own), plain TRF with a
-# 2-point finite-difference Jacobian on all points and scipy's default tolerances.
-model = _Model("free", "thesis", sq.tilt)
-p_ours = np.array([sq.a1, sq.a2, sq.a3, sq.e1, sq.e2, sq.theta, *sq.center, 0.0, 0.0])
+# Baseline: the same objective from the same start (the initial guess of the pose our
+# multi-start chose; it has no multi-start of its own), plain TRF with a 2-point
+# finite-difference Jacobian on all points and scipy's default tolerances.
+start = Superquadric.from_parameters(rep.start)
+model = _Model("free", "thesis", start.tilt)
+p_start = np.array([start.a1, start.a2, start.a3, start.e1, start.e2, start.theta, *start.center, 0.0, 0.0])
 sw = np.sqrt(w / w.mean())
 lo, hi = model.bounds(20.0)
 
 
 def baseline():
-    start = np.array([p_ours[0] * 1.05, p_ours[1] * 0.95, p_ours[2] * 1.05, 2.5, 1.0, p_ours[5], *p_ours[6:9], 0.0, 0.0])
-    return least_squares(lambda p: model.residuals(p, X, sw), start, jac="2-point", bounds=(lo, hi),
+    return least_squares(lambda p: model.residuals(p, X, sw), p_start, jac="2-point", bounds=(lo, hi),
                          method="trf", x_scale="jac", max_nfev=200)
 
 
 a, b = compare(f"superquadric fit, {len(X)} vertices (ours: subsample multi-start + TRF, "
                "normal-equation polish on all points)", ours, baseline, repeat=3, baseline_repeat=1)
-pb = b.result.x
-rel = np.abs(p_ours[:9] - pb[:9]) / np.maximum(np.abs(pb[:9]), 1.0)
-cost_ours = 0.5 * float(np.sum(model.residuals(p_ours, X, sw) ** 2))
+theirs = model.superquadric(b.result.x).canonical()
+
+
+def shape(q):
+    return np.r_[q.a1, q.a2, q.a3, q.e1, q.e2, q.center]
+
+
+rel = np.abs(shape(sq) - shape(theirs)) / np.maximum(np.abs(shape(theirs)), 1.0)
+axis_deg = np.degrees(np.arccos(min(1.0, abs(float(sq.axis @ theirs.axis)))))
+ours_model = _Model("free", "thesis", sq.tilt)
+cost_ours = 0.5 * float(np.sum(ours_model.residuals(np.r_[shape(sq)[:5], sq.theta, sq.center, 0.0, 0.0], X, sw) ** 2))
 cost_base = float(b.result.cost)
 print(f"  objective: ours {cost_ours:.10g}, baseline {cost_base:.10g}, relative difference "
       f"{(cost_ours - cost_base) / cost_base:+.1e} (negative: ours is lower)")
 print(f"  largest relative parameter difference to the baseline's optimum: {rel.max():.2e} "
-      f"(a1 a2 a3 e1 e2 theta x0 y0 z0: {np.array2string(rel, precision=1)})")
+      f"(a1 a2 a3 e1 e2 x0 y0 z0: {np.array2string(rel, precision=1)}), axes {axis_deg:.4f} deg apart")
 print(f"  our fit: {rep.status}; baseline: {b.result.message} after {b.result.nfev} evaluations")
 print(f"  target: < 3 s and >= 10x; measured {a.median_s:.2f} s, {b.median_s / a.median_s:.1f}x")
 

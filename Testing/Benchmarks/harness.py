@@ -33,29 +33,59 @@ class Timing:
     result: object
 
 
+def _reset_peak() -> bool:
+    """Reset the kernel's peak-RSS mark (Linux >= 4.0); False where that is not possible."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def _peak_rss_bytes() -> int:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024
+    raise OSError("no VmHWM in /proc/self/status")
+
+
 def measure(name: str, fn, repeat: int = 3) -> Timing:
-    """Median wall time of ``fn()`` over ``repeat`` runs and its peak extra resident memory."""
+    """Median wall time of ``fn()`` over ``repeat`` runs and its peak extra resident memory.
+
+    The peak comes from the kernel's high-water mark, reset before each run. A thread
+    polling the resident size instead (the fallback where the mark cannot be reset) slowed
+    code made of many short numpy calls by up to 60%, through the GIL.
+    """
     times, peaks, result = [], [], None
     for _ in range(repeat):
         gc.collect()
         base = _rss_bytes()
-        peak = [base]
-        done = threading.Event()
+        sampler = None
+        if _reset_peak():
+            def peak_now():
+                return _peak_rss_bytes()
+        else:
+            peak = [base]
+            done = threading.Event()
 
-        def sample():
-            while not done.is_set():
-                peak[0] = max(peak[0], _rss_bytes())
-                time.sleep(0.005)
+            def sample():
+                while not done.is_set():
+                    peak[0] = max(peak[0], _rss_bytes())
+                    time.sleep(0.005)
 
-        sampler = threading.Thread(target=sample, daemon=True)
-        sampler.start()
+            def peak_now():
+                done.set()
+                sampler.join()
+                return max(peak[0], _rss_bytes())
+
+            sampler = threading.Thread(target=sample, daemon=True)
+            sampler.start()
         t0 = time.perf_counter()
         result = fn()
         times.append(time.perf_counter() - t0)
-        done.set()
-        sampler.join()
-        peak[0] = max(peak[0], _rss_bytes())
-        peaks.append((peak[0] - base) / 2**20)
+        peaks.append((peak_now() - base) / 2**20)
     return Timing(name, statistics.median(times), times, max(peaks), result)
 
 
