@@ -358,7 +358,7 @@ def cap_tips(mesh: Mesh, sq: Superquadric, curve: np.ndarray, cap_faces: np.ndar
     t_w = tangent - np.einsum("ij,ij->i", tangent, n)[:, None] * n
     t_w /= np.maximum(np.linalg.norm(t_w, axis=1, keepdims=True), 1e-12)
     t_u = np.cross(t_w, n)
-    t_u *= np.sign(np.einsum("ij,ij->i", t_u, t_eta))[:, None] + (np.einsum("ij,ij->i", t_u, t_eta) == 0)[:, None]
+    t_u[np.einsum("ij,ij->i", t_u, t_eta) < 0] *= -1.0  # u grows with eta
     tree = cKDTree(pts)
     neighbourhoods = tree.query_ball_point(curve, window_mm)
     out = curve.copy()
