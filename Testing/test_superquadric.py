@@ -184,3 +184,28 @@ def test_bad_inputs():
         fit(pts, mode="sideways")
     with pytest.raises(mg.InputError, match="positive"):
         Superquadric(-1, 1, 1, 1, 1)
+
+
+def test_weighted_subsample_is_unbiased_at_any_size():
+    """With unit weights inside it, an area-weighted subsample must estimate the weighted
+    objective, also when it is half the points (drawn without replacement the heavy points
+    saturate and the estimate drifts toward the unweighted mean)."""
+    from MitralGeomLib.superquadric import _weighted_subsample
+
+    rng = np.random.default_rng(0)
+    n = 100_000
+    w = np.where(np.arange(n) < n // 10, 20.0, 1.0)  # a tenth of the points carry 2/3 of the weight
+    value = (np.arange(n) < n // 10).astype(float)  # 1 on the heavy points
+    weighted_mean = np.sum(w * value) / w.sum()  # 0.69
+    for k in (2_000, 50_000):
+        idx = _weighted_subsample(n, w, k, rng)
+        assert abs(value[idx].mean() - weighted_mean) < 0.02, k
+
+
+def test_fit_reports_its_starting_superquadric():
+    ph = mg.make_phantom(transform="random", seed=5)
+    sq, rep = fit(ph.mesh.points, ph.mesh.vertex_areas(), mode="free")
+    start = Superquadric.from_parameters(rep.start)
+    # the start is a guess near the result, not the result
+    assert abs(abs(float(start.axis @ sq.axis)) - 1) < 0.2
+    assert not np.isclose(start.a3, sq.a3, rtol=1e-6)
