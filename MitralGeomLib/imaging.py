@@ -133,24 +133,32 @@ def crop(image, box_mm=None, box_voxels=None):
     return sitk.RegionOfInterest(image, [int(v) for v in hi - lo], [int(v) for v in lo])
 
 
-def denoise(image, median_radius: int = 1, time_step: float = 0.001, iterations: int = 10):
+def denoise(image, median_radius: int = 1, time_step: float = 0.001, iterations: int = 10,
+            threads: int | None = None):
     """Median filter (radius in voxels) then curvature flow, as float32 (thesis B.1, App. B).
 
     ``time_step`` is on the unit voxel grid, as in the thesis: its default is the thesis'
     0.001, and the explicit scheme is stable up to the CFL bound 2^-3 = 0.125 of a unit
     3-D grid, beyond which it is refused. (ITK's filter takes the step in physical units,
     mm^2; it is given ``time_step * min(spacing)^2``, the same flow on the voxel grid.)
+    ``threads``: ITK threads per filter (default: SimpleITK's global setting).
     """
     import SimpleITK as sitk
 
     _check_denoise(median_radius, time_step, iterations)
     out = image if image.GetPixelID() == sitk.sitkFloat32 else sitk.Cast(image, sitk.sitkFloat32)
     if median_radius > 0:
-        out = sitk.Median(out, [int(median_radius)] * 3)
+        out = _filter(sitk.MedianImageFilter, threads, Radius=[int(median_radius)] * 3).Execute(out)
     if iterations > 0:
         physical_step = float(time_step) * min(image.GetSpacing()) ** 2
-        out = sitk.CurvatureFlow(out, timeStep=physical_step, numberOfIterations=int(iterations))
+        out = _filter(sitk.CurvatureFlowImageFilter, threads, TimeStep=physical_step,
+                      NumberOfIterations=int(iterations)).Execute(out)
     return sitk.Cast(out, sitk.sitkFloat32)
+
+
+def _empty_window(lower, upper, lo_seen, hi_seen) -> InputError:
+    return InputError(f"the mask is empty after thresholding: the window [{lower:g}, {upper:g}] selects no "
+                      f"voxel; the image's intensities range over [{lo_seen:g}, {hi_seen:g}].")
 
 
 def _check_denoise(median_radius, time_step, iterations):
@@ -184,7 +192,7 @@ def brickwise(image, filter_fn, halo: int, active_fn, brick: int = BRICK, out_dt
     bricks keep the image's spacing, origin and direction). Bricks for which
     ``active_fn(grown_brick_as_numpy, lo, hi)`` is false are left zero (``lo``, ``hi``: the
     grown brick's (z, y, x) index range). ``workers`` bricks run at once; ``filter_fn``
-    should then run its filters on one thread each (`_one_thread`). Memory: the output array
+    should then run its filters on one thread each (`_filter`). Memory: the output array
     and one grown brick at a time, never a whole-volume float copy.
 
     Returns
@@ -251,10 +259,12 @@ def _majority_at_least(view: np.ndarray, level: float, radius: int) -> np.ndarra
     return count >= (width ** 3 + 1) // 2
 
 
-def _one_thread(filter_class, **settings):
-    """A SimpleITK filter object on one thread, with ``Set<Name>(value)`` for each setting."""
+def _filter(filter_class, threads: int | None = None, **settings):
+    """A SimpleITK filter object with ``Set<Name>(value)`` for each setting, on ``threads``
+    ITK threads (None: SimpleITK's global default)."""
     f = filter_class()
-    f.SetNumberOfThreads(1)
+    if threads is not None:
+        f.SetNumberOfThreads(int(threads))
     for name, value in settings.items():
         getattr(f, "Set" + name)(value)
     return f
@@ -309,28 +319,17 @@ def denoised_mask(image, lower=None, upper=None, median_radius: int = 1, time_st
     if marker_lower is not None and hi_seen < marker_lower:
         marker_lower = None  # no voxel, smoothed or not, can be that bright
     if marker_lower is not None:
-        margin = min(image.GetSpacing()) if marker_margin_mm is None else marker_margin_mm
+        margin = _marker_margin_mm(image, marker_margin_mm)
         margin_vox = max(_ball_radius_voxels(image, margin)) if margin > 0 else 0
     halo = int(median_radius) + int(iterations) + margin_vox
-    physical_step = float(time_step) * min(image.GetSpacing()) ** 2
 
     def chain(sub):
-        out = sitk.Cast(sub, sitk.sitkFloat32)
-        if median_radius > 0:
-            out = _one_thread(sitk.MedianImageFilter, Radius=[int(median_radius)] * 3).Execute(out)
-        if iterations > 0:
-            out = _one_thread(sitk.CurvatureFlowImageFilter, TimeStep=physical_step,
-                              NumberOfIterations=int(iterations)).Execute(out)
-        mask = _one_thread(sitk.BinaryThresholdImageFilter, LowerThreshold=lower, UpperThreshold=upper,
-                           InsideValue=1, OutsideValue=0).Execute(out)
+        # one ITK thread per filter: `brickwise` runs two bricks at a time
+        out = denoise(sub, median_radius, time_step, iterations, threads=1)
+        mask = _filter(sitk.BinaryThresholdImageFilter, 1, LowerThreshold=lower, UpperThreshold=upper,
+                       InsideValue=1, OutsideValue=0).Execute(out)
         if marker_lower is not None:
-            markers = _one_thread(sitk.BinaryThresholdImageFilter, LowerThreshold=float(marker_lower),
-                                  UpperThreshold=1e30, InsideValue=1, OutsideValue=0).Execute(out)
-            if sitk.GetArrayViewFromImage(markers).any():
-                if margin_vox:
-                    markers = _one_thread(sitk.BinaryDilateImageFilter, KernelRadius=_ball_radius_voxels(sub, margin),
-                                          KernelType=sitk.sitkBall).Execute(markers)
-                mask = mask & (markers == 0)
+            mask = remove_markers(mask, out, marker_lower, marker_margin_mm, threads=1)
         return mask
 
     # Where the median can reach the guard: where a majority of its neighbourhood does (the
@@ -350,8 +349,7 @@ def denoised_mask(image, lower=None, upper=None, median_radius: int = 1, time_st
 
     arr, bricks = brickwise(image, chain, halo, can_reach_window, brick, progress=progress, what="denoising")
     if not arr.any():
-        raise InputError(f"the mask is empty after thresholding: the window [{lower:g}, {upper:g}] selects no "
-                         f"voxel; the image's intensities range over [{lo_seen:g}, {hi_seen:g}].")
+        raise _empty_window(lower, upper, lo_seen, hi_seen)
     return (_as_mask_image(arr, image), ThresholdReport(lower, upper, "window", (lo_seen, hi_seen)), bricks)
 
 
@@ -399,21 +397,30 @@ def threshold(image, lower=None, upper=None, auto: str | None = None, classes: i
         method = "window"
     mask = sitk.BinaryThreshold(image, float(lower), float(upper), 1, 0)
     if not sitk.GetArrayViewFromImage(mask).any():
-        raise InputError(f"the mask is empty after thresholding: the window [{lower:g}, {upper:g}] selects no "
-                         f"voxel; the image's intensities range over [{lo_seen:g}, {hi_seen:g}].")
+        raise _empty_window(lower, upper, lo_seen, hi_seen)
     return mask, ThresholdReport(float(lower), float(upper), method, (lo_seen, hi_seen))
 
 
-def remove_markers(mask, image, marker_lower: float, margin_mm: float | None = None):
+def remove_markers(mask, image, marker_lower: float, margin_mm: float | None = None,
+                   threads: int | None = None):
     """Take registration markers (voxels brighter than ``marker_lower``, sand/clay beads) and
     a margin around them (default one voxel: their blurred rims) out of a tissue mask."""
     import SimpleITK as sitk
 
-    markers = sitk.BinaryThreshold(image, float(marker_lower), 1e30, 1, 0)
-    margin = min(image.GetSpacing()) if margin_mm is None else margin_mm
+    mask = sitk.Cast(mask > 0, sitk.sitkUInt8)
+    markers = _filter(sitk.BinaryThresholdImageFilter, threads, LowerThreshold=float(marker_lower),
+                      UpperThreshold=1e30, InsideValue=1, OutsideValue=0).Execute(image)
+    if not sitk.GetArrayViewFromImage(markers).any():
+        return mask
+    margin = _marker_margin_mm(image, margin_mm)
     if margin > 0:
-        markers = sitk.BinaryDilate(markers, _ball_radius_voxels(image, margin), sitk.sitkBall)
-    return sitk.Cast((mask > 0) & (markers == 0), sitk.sitkUInt8)
+        markers = _filter(sitk.BinaryDilateImageFilter, threads, KernelRadius=_ball_radius_voxels(image, margin),
+                          KernelType=sitk.sitkBall).Execute(markers)
+    return mask & (markers == 0)
+
+
+def _marker_margin_mm(image, margin_mm: float | None) -> float:
+    return min(image.GetSpacing()) if margin_mm is None else float(margin_mm)
 
 
 def _ball_radius_voxels(image, radius_mm: float):
@@ -442,11 +449,11 @@ def clean_mask(mask, opening_mm: float = 0.0, closing_mm: float = 0.0, seed_mm=N
 
         def morphology(sub):
             if close_r:
-                sub = _one_thread(sitk.BinaryMorphologicalClosingImageFilter, KernelRadius=close_r,
-                                  KernelType=sitk.sitkBall).Execute(sub)
+                sub = _filter(sitk.BinaryMorphologicalClosingImageFilter, 1, KernelRadius=close_r,
+                              KernelType=sitk.sitkBall).Execute(sub)
             if open_r:
-                sub = _one_thread(sitk.BinaryMorphologicalOpeningImageFilter, KernelRadius=open_r,
-                                  KernelType=sitk.sitkBall).Execute(sub)
+                sub = _filter(sitk.BinaryMorphologicalOpeningImageFilter, 1, KernelRadius=open_r,
+                              KernelType=sitk.sitkBall).Execute(sub)
             return sub
 
         arr, _ = brickwise(out, morphology, halo, lambda block, lo, hi: bool(block.any()), brick)

@@ -206,7 +206,7 @@ class ValveModel:
 
     # -------------------------------------------------------- measurements
     def measurements(self) -> dict:
-        """Metric -> value (mm, mm^2, %), see `measures.UNITS`."""
+        """Metric -> value (mm, mm*mm, %), see `measures.UNITS`."""
         out = {}
         if len(self.leaflets) == 1:
             out.update(self._main.measurements)

@@ -74,12 +74,14 @@ def segment_id_by_name(segmentation_node, name: str) -> str:
 
 
 # ------------------------------------------------------------------ out of the library
-def _folder(scene, name: str):
+def _folder(scene, name: str, create: bool = True):
+    """(subject hierarchy, the top-level folder ``name``); made when missing unless not
+    ``create`` (then the folder id is 0)."""
     import slicer
 
     sh = slicer.vtkMRMLSubjectHierarchyNode.GetSubjectHierarchyNode(scene)
     folder = sh.GetItemChildWithName(sh.GetSceneItemID(), name)
-    if not folder:
+    if not folder and create:
         folder = sh.CreateFolderItem(sh.GetSceneItemID(), name)
     return sh, folder
 
@@ -92,11 +94,18 @@ def _children(sh, folder) -> list:
     return [ids.GetId(i) for i in range(ids.GetNumberOfIds())]
 
 
-def _child_node_by_name(scene, sh, folder, class_name: str, name: str):
+def _find_child_node(sh, folder, class_name: str, name: str):
     for item in _children(sh, folder):
         node = sh.GetItemDataNode(item)
         if node is not None and node.IsA(class_name) and node.GetName() == name:
             return node
+    return None
+
+
+def _child_node_by_name(scene, sh, folder, class_name: str, name: str):
+    node = _find_child_node(sh, folder, class_name, name)
+    if node is not None:
+        return node
     node = scene.AddNewNodeByClass(class_name, name)
     item = sh.GetItemByDataNode(node)
     if item:
@@ -240,24 +249,20 @@ def model_from_scene(scene, folder_name: str = "Mitral valve"):
     import tempfile
     from pathlib import Path
 
-    import slicer
-
     from .model import ValveModel
 
-    sh = slicer.vtkMRMLSubjectHierarchyNode.GetSubjectHierarchyNode(scene)
-    folder = sh.GetItemChildWithName(sh.GetSceneItemID(), folder_name)
+    sh, folder = _folder(scene, folder_name, create=False)
     if not folder:
         raise InputError(f"no folder {folder_name!r} in the scene; analyse a valve first.")
-    for item in _children(sh, folder):
-        node = sh.GetItemDataNode(item)
-        if node is not None and node.IsA("vtkMRMLTextNode") and node.GetName() == _MODEL_TEXT_NODE:
-            doc = json.loads(node.GetText())
-            with tempfile.TemporaryDirectory() as tmp:
-                target = Path(tmp)
-                (target / "model.json").write_text(doc["model.json"])
-                (target / "fields.npz").write_bytes(base64.b64decode(doc["fields.npz"]))
-                return ValveModel.load(target)
-    raise InputError(f"folder {folder_name!r} holds no MitralGeom model data.")
+    node = _find_child_node(sh, folder, "vtkMRMLTextNode", _MODEL_TEXT_NODE)
+    if node is None:
+        raise InputError(f"folder {folder_name!r} holds no MitralGeom model data.")
+    doc = json.loads(node.GetText())
+    with tempfile.TemporaryDirectory() as tmp:
+        target = Path(tmp)
+        (target / "model.json").write_text(doc["model.json"])
+        (target / "fields.npz").write_bytes(base64.b64decode(doc["fields.npz"]))
+        return ValveModel.load(target)
 
 
 def labelmap_to_segmentation(scene, labelmap_node, names: dict | None = None, segmentation_node=None):

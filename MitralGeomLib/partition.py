@@ -302,8 +302,7 @@ def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_p
         # Rims drawn by the A/V label boundary wander across the cap with the noise of the
         # triangle normals; the cap's tip, fitted to all cap vertices nearby, does not.
         cap = valid & (np.abs(dots) < 0.8)
-        ann_pts = smooth_curve(cap_tips(mesh, sq, ann_pts, cap), closed_rims)
-        fre_pts = smooth_curve(cap_tips(mesh, sq, fre_pts, cap), closed_rims)
+        ann_pts, fre_pts = (smooth_curve(c, closed_rims) for c in cap_tips(mesh, sq, [ann_pts, fre_pts], cap))
     part = Partition(labels, kind, ann_pts, fre_pts,
                      _eta_omega(sq, ann_pts), _eta_omega(sq, fre_pts), atrial, ventricular, None, report)
     part.frame = valve_frame(sq, part, anterior_point)
@@ -312,9 +311,9 @@ def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_p
     return part
 
 
-def cap_tips(mesh: Mesh, sq: Superquadric, curve: np.ndarray, cap_faces: np.ndarray,
-             window_mm: float | None = None, max_points: int = 512) -> np.ndarray:
-    """Move each point of a rough rim curve to the tip of the rounded cap around it.
+def cap_tips(mesh: Mesh, sq: Superquadric, curves, cap_faces: np.ndarray,
+             window_mm: float | None = None, max_points: int = 512) -> list[np.ndarray]:
+    """Move each point of rough rim curves to the tip of the rounded cap around it.
 
     The tip is where the surface normal is perpendicular to the superquadric normal ``n``:
     across the cap, the surface's extent ``u`` along the superquadric's eta direction is
@@ -326,8 +325,8 @@ def cap_tips(mesh: Mesh, sq: Superquadric, curve: np.ndarray, cap_faces: np.ndar
 
     Parameters
     ----------
-    curve : (N, 3)
-        Rough rim points, in order (mm).
+    curves : sequence of (N, 3)
+        Rough rim curves, each in order (mm); the cap vertices are gathered once for all.
     cap_faces : (M,) bool
         Triangles that can belong to a cap (normal far from the superquadric normal).
     window_mm : float, optional
@@ -339,27 +338,32 @@ def cap_tips(mesh: Mesh, sq: Superquadric, curve: np.ndarray, cap_faces: np.ndar
     """
     from scipy.spatial import cKDTree
 
-    curve = np.asarray(curve, float)
-    if len(curve) < 3 or not cap_faces.any():
-        return curve
-    if len(curve) > max_points:
-        curve = curve[np.linspace(0, len(curve) - 1, max_points).round().astype(int)]
+    curves = [np.asarray(c, float) for c in curves]
+    if not cap_faces.any():
+        return curves
     cap_vertices = np.unique(mesh.faces[cap_faces].ravel())
     pts = mesh.points[cap_vertices]
     if window_mm is None:
         f = mesh.faces[cap_faces]
         edge = np.linalg.norm(mesh.points[f[:, 1]] - mesh.points[f[:, 0]], axis=1).mean()
         window_mm = max(4.0 * edge, 1.0)
+    tree = cKDTree(pts)
+    return [_tips_of(sq, c, pts, tree, window_mm, max_points) for c in curves]
+
+
+def _tips_of(sq, curve, pts, tree, window_mm, max_points):
+    if len(curve) < 3:
+        return curve
+    if len(curve) > max_points:
+        curve = curve[np.linspace(0, len(curve) - 1, max_points).round().astype(int)]
     pr = sq.project(curve, tol=1e-6)
     n = sq.normal(pr.eta, pr.omega)
-    h = 1e-4
-    t_eta = sq.point(pr.eta + h, pr.omega) - sq.point(pr.eta - h, pr.omega)
+    t_eta = sq.eta_direction(pr.eta, pr.omega)
     tangent = np.gradient(curve, axis=0)
     t_w = tangent - np.einsum("ij,ij->i", tangent, n)[:, None] * n
     t_w /= np.maximum(np.linalg.norm(t_w, axis=1, keepdims=True), 1e-12)
     t_u = np.cross(t_w, n)
     t_u[np.einsum("ij,ij->i", t_u, t_eta) < 0] *= -1.0  # u grows with eta
-    tree = cKDTree(pts)
     neighbourhoods = tree.query_ball_point(curve, window_mm)
     out = curve.copy()
     sigma_w = 0.5 * window_mm

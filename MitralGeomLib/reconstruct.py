@@ -76,10 +76,7 @@ def side_surface(sq: Superquadric, deviation, eta_annulus, eta_free_edge, omega_
 def _cap_frame(sq, medial_deviation, eta, omega, direction):
     """Centre (medial point), superquadric normal and outward tangent at a rim."""
     n = sq.normal(eta, omega)
-    h = 1e-6
-    tangent = (sq.point(eta + h, omega) - sq.point(eta - h, omega)) / (2 * h)
-    tangent = tangent - np.einsum("ij,ij->i", tangent, n)[:, None] * n
-    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    tangent = sq.eta_direction(eta, omega, n)
     centre = sq.point(eta, omega) + medial_deviation(eta, omega)[:, None] * n
     return centre, n, direction * tangent
 

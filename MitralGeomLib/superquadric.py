@@ -227,6 +227,15 @@ class Superquadric:
         """Unit outward normal at p(eta, omega) in input coordinates."""
         return self.normal_local(eta, omega) @ self.rotation.T
 
+    def eta_direction(self, eta, omega, normal=None) -> np.ndarray:
+        """Unit tangent along increasing eta at p(eta, omega), input coordinates (made
+        perpendicular to ``normal``, the normal there, when it is given)."""
+        h = 1e-6
+        tangent = (self.point(eta + h, omega) - self.point(eta - h, omega)) / (2 * h)
+        if normal is not None:
+            tangent = tangent - np.einsum("ij,ij->i", tangent, normal)[:, None] * normal
+        return tangent / np.linalg.norm(tangent, axis=1, keepdims=True)
+
     def normal_at(self, points: np.ndarray) -> np.ndarray:
         """Unit outward normal of the level set of F through each input-coordinate point."""
         return self.gradient_direction_local(self.to_local(points)) @ self.rotation.T
