@@ -1,7 +1,7 @@
 """Exports for finite-element solvers and printing.
 
 * Abaqus ``.inp``: the medial surface as S3 shell elements with ``*NODAL THICKNESS`` and
-  node sets ANNULUS and FREE_EDGE (the first and last rows of the medial grid);
+  node sets ANNULUS and FREE_EDGE (the boundary nodes nearest each leaflet's annulus / free edge);
 * FEBio ``.feb`` (format 4.0): the same shells with per-node shell thickness;
 * meshes (.vtp .vtk .stl .ply .obj) of every surface and the closed solid (STL for printing).
 
@@ -29,29 +29,50 @@ def _atomic_write_text(path: Path, text: str) -> Path:
     return path
 
 
-def _rim_node_sets(medial: Mesh):
-    """Node indices (0-based) of the annulus and free-edge rows of a medial grid mesh."""
+def _rim_node_sets(medial: Mesh, rims=None):
+    """Node indices (0-based) of the annulus and free-edge boundary of a medial mesh.
+
+    With ``rims`` = (annulus curves, free-edge curves), the anatomical curves of the
+    model's leaflets, each boundary node goes to the kind of curve it is nearer (a
+    leaflet's commissural sides are split halfway). This matters for a closed valve's
+    leaflets, whose (eta, omega) domain edges are not their annulus and free edge. Without
+    curves: a whole valve's two boundary rows by eta, or each boundary loop split at its
+    median eta.
+    """
+    from scipy.spatial import cKDTree
+
     loops = medial.boundary_loops()
-    if len(loops) == 2:
-        eta = medial.point_data.get("eta")
-        means = [eta[l].mean() for l in loops] if eta is not None else [0, 1]
-        ann = loops[int(np.argmax(means))]
-        free = loops[int(np.argmin(means))]
+    boundary = np.unique(np.concatenate(loops)) if loops else np.arange(medial.n_points)
+    if rims is not None:
+        annulus_curves, free_curves = rims
+        pts = medial.points[boundary]
+        to_annulus = cKDTree(np.vstack(annulus_curves)).query(pts)[0]
+        to_free = cKDTree(np.vstack(free_curves)).query(pts)[0]
+        near_annulus = to_annulus <= to_free
+        return np.sort(boundary[near_annulus]), np.sort(boundary[~near_annulus])
+    eta = medial.point_data.get("eta")
+    if eta is None:
+        raise InputError("the medial mesh has no 'eta' point data and no rim curves were given; "
+                         "export the medial surface of a model.")
+    if len(loops) == 2 and len(medial.split_components()) == 1:
+        ann, free = sorted(loops, key=lambda l: eta[l].mean(), reverse=True)
         return np.sort(ann), np.sort(free)
-    # one leaflet: a single boundary loop; split by eta about its median
-    eta = medial.point_data["eta"]
-    b = np.unique(np.concatenate(loops)) if loops else np.arange(medial.n_points)
-    mid = np.median(eta[b])
-    return np.sort(b[eta[b] >= mid]), np.sort(b[eta[b] < mid])
+    ann, free = [], []
+    for loop in loops:
+        upper = eta[loop] >= np.median(eta[loop])
+        ann.append(loop[upper])
+        free.append(loop[~upper])
+    return np.sort(np.concatenate(ann)), np.sort(np.concatenate(free))
 
 
-def write_abaqus(medial: Mesh, path, name: str = "MitralValve") -> Path:
-    """Abaqus input deck: S3 shells of the medial surface with nodal thickness (mm)."""
+def write_abaqus(medial: Mesh, path, name: str = "MitralValve", rims=None) -> Path:
+    """Abaqus input deck: S3 shells of the medial surface with nodal thickness (mm);
+    node sets ANNULUS / FREE_EDGE from ``rims`` (see `_rim_node_sets`)."""
     if "thickness" not in medial.point_data:
         raise InputError("the medial mesh has no 'thickness' point data; export the medial surface of a model.")
     path = Path(path)
     t = np.asarray(medial.point_data["thickness"], float)
-    ann, free = _rim_node_sets(medial)
+    ann, free = _rim_node_sets(medial, rims)
     lines = ["*HEADING", f"{name}: medial surface, S3 shells, nodal thickness in mm (MitralGeom)",
              f"*PART, NAME={name}", "*NODE"]
     lines += [f"{i + 1}, {x:.9g}, {y:.9g}, {z:.9g}" for i, (x, y, z) in enumerate(medial.points)]
@@ -68,8 +89,9 @@ def write_abaqus(medial: Mesh, path, name: str = "MitralValve") -> Path:
     return _atomic_write_text(path, "\n".join(lines) + "\n")
 
 
-def write_febio(medial: Mesh, path) -> Path:
-    """FEBio 4.0 model: tri3 shells of the medial surface with per-node shell thickness."""
+def write_febio(medial: Mesh, path, rims=None) -> Path:
+    """FEBio 4.0 model: tri3 shells of the medial surface with per-node shell thickness;
+    node sets annulus / free_edge from ``rims`` (see `_rim_node_sets`)."""
     if "thickness" not in medial.point_data:
         raise InputError("the medial mesh has no 'thickness' point data; export the medial surface of a model.")
     path = Path(path)
@@ -86,7 +108,7 @@ def write_febio(medial: Mesh, path) -> Path:
     elems = ET.SubElement(mesh, "Elements", type="tri3", name="leaflets")
     for i, f in enumerate(medial.faces):
         ET.SubElement(elems, "elem", id=str(i + 1)).text = ",".join(str(v + 1) for v in f)
-    ann, free = _rim_node_sets(medial)
+    ann, free = _rim_node_sets(medial, rims)
     for set_name, ids in (("annulus", ann), ("free_edge", free)):
         ET.SubElement(mesh, "NodeSet", name=set_name).text = ",".join(str(v + 1) for v in ids)
     domains = ET.SubElement(root, "MeshDomains")
@@ -107,10 +129,12 @@ def export_model(model, directory, fmt: str, level=None) -> list[Path]:
     directory.mkdir(parents=True, exist_ok=True)
     surfaces = model.surfaces(level)
     medial = surfaces["medial"]
+    rims = ([leaf.annulus_curve for leaf in model.leaflets.values()],
+            [leaf.free_edge_curve for leaf in model.leaflets.values()])
     if fmt == "abaqus":
-        return [write_abaqus(medial, directory / "medial_shells.inp")]
+        return [write_abaqus(medial, directory / "medial_shells.inp", rims=rims)]
     if fmt == "febio":
-        return [write_febio(medial, directory / "medial_shells.feb")]
+        return [write_febio(medial, directory / "medial_shells.feb", rims=rims)]
     out = [write_mesh(m, directory / f"{name.replace('/', '_')}.{fmt}") for name, m in surfaces.items()]
     out.append(write_mesh(model.closed_solid(level), directory / f"closed_solid.{fmt}"))
     return out

@@ -5,8 +5,8 @@ and its base ``MeasurementPreset``) reports the same quantity, the metric name a
 its own: "Annulus circumference (3D)", "A-P distance", "AL-PM distance", "Annulus height",
 "Annulus area (2D)" / "(3D)", "Leaflet area (atrial) - <segment> (3D)", areas in mm*mm.
 Two definitions differ: SlicerHeart takes A-P and AL-PM between annulus points it places
-(or the user moves), here they are the ring's extents through its centroid along the valve
-frame's y and x axes; and its 3-D annulus area is a thin-plate "soap bubble", here a
+(or the user moves), here between the points where the ring crosses the valve frame's y and
+x axis lines through its centroid (`annulus_landmarks`); and its 3-D annulus area is a thin-plate "soap bubble", here a
 minimal surface. Metrics it does not have (free edge, AHCWR, leaflet length, thickness)
 keep descriptive names.
 """
@@ -99,21 +99,52 @@ def ring_frame(ring: np.ndarray, frame: np.ndarray | None = None) -> RingFrame:
     return RingFrame(c, x, y, z)
 
 
-def _extent_through_centre(local_xy: np.ndarray, direction: int) -> float:
-    """Width of a closed planar curve along an axis line through the origin.
-
-    The curve is cut by the line (the other coordinate = 0); the width is the distance
-    between the outermost crossing on each side.
-    """
+def _crossings(local_xy: np.ndarray, direction: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Indices and positions where a closed planar curve crosses the axis line through the
+    origin along ``direction`` (the other coordinate changes sign): (K,) segment starts,
+    (K,) interpolation fractions, (K,) positions along the axis."""
     other = 1 - direction
     a = local_xy
     b = np.roll(local_xy, -1, axis=0)
-    crosses = np.sign(a[:, other]) != np.sign(b[:, other])
+    crosses = np.flatnonzero(np.sign(a[:, other]) != np.sign(b[:, other]))
     t = a[crosses, other] / (a[crosses, other] - b[crosses, other])
     pos = a[crosses, direction] + t * (b[crosses, direction] - a[crosses, direction])
-    if len(pos) < 2:
-        return float(np.ptp(local_xy[:, direction]))
-    return float(pos.max() - pos.min())
+    return crosses, t, pos
+
+
+#: Annulus landmarks, SlicerHeart's mitral names: anterior and posterior points,
+#: anterolateral and posteromedial commissures.
+LANDMARKS = ("A", "P", "AL", "PM")
+
+
+def annulus_landmarks(ring: np.ndarray, frame: np.ndarray | None = None, n: int = 720) -> dict:
+    """A, P, AL and PM points on a closed annulus ring (mm, input coordinates).
+
+    They are where the ring, seen along the valve axis (the frame's z; without a frame its
+    plane normal, and the signs are arbitrary), crosses the y (A at +y, P at -y) and x axis
+    lines through its centroid; "A-P distance" and "AL-PM distance" are the distances
+    between them. The valve frame is right-handed (x = y cross
+    z, z towards the atrium, y anterior), so seen from the atrium with anterior at 12
+    o'clock +x is at 3 o'clock: the posteromedial commissure in a patient's coordinates
+    (LPS or RAS). In mirrored data or data without patient orientation AL and PM swap
+    with the handedness, and A / P are only as right as the frame's anterior direction.
+    """
+    even = resample_closed(np.asarray(ring, float), n)
+    return _landmarks_of(even, ring_frame(even, frame).local(even)[:, :2])
+
+
+def _landmarks_of(even: np.ndarray, loc: np.ndarray) -> dict:
+    """Landmarks of an evenly resampled ring from its in-plane frame coordinates."""
+    n = len(even)
+    out = {}
+    for direction, (plus, minus) in ((1, ("A", "P")), (0, ("PM", "AL"))):
+        start, t, pos = _crossings(loc, direction)
+        if len(pos) < 2:
+            continue
+        for name, k in ((plus, int(np.argmax(pos))), (minus, int(np.argmin(pos)))):
+            a, b = even[start[k]], even[(start[k] + 1) % n]
+            out[name] = a + t[k] * (b - a)
+    return out
 
 
 def minimal_surface_area(ring: np.ndarray, n_rings: int = 24, iterations: int = 400) -> float:
@@ -159,7 +190,7 @@ def ring_measurements(ring: np.ndarray, frame: np.ndarray | None = None, n: int 
     -------
     dict
         circumference, 2-D area on the best-fit plane, 3-D minimal-surface area, A-P
-        distance and AL-PM (commissural) distance through the ring's centroid, annulus
+        and AL-PM (commissural) distances between the `annulus_landmarks`, annulus
         (saddle) height along the plane normal, and AHCWR = height / AL-PM distance.
     """
     ring = np.asarray(ring, float)
@@ -176,8 +207,11 @@ def ring_measurements(ring: np.ndarray, frame: np.ndarray | None = None, n: int 
     u = np.cross(normal, rf.x)
     planar = np.stack([(even - c) @ np.cross(u, normal), (even - c) @ u], 1)
     area_2d = 0.5 * abs(np.sum(planar[:, 0] * np.roll(planar[:, 1], -1) - np.roll(planar[:, 0], -1) * planar[:, 1]))
-    cw = _extent_through_centre(loc[:, :2], 0)
-    ap = _extent_through_centre(loc[:, :2], 1)
+    marks = _landmarks_of(even, loc[:, :2])
+    # distances between the landmarks (SlicerHeart's definition); the plain extent along the
+    # axis when the ring does not cross it twice
+    ap = float(np.linalg.norm(marks["A"] - marks["P"])) if {"A", "P"} <= marks.keys() else float(np.ptp(loc[:, 1]))
+    cw = float(np.linalg.norm(marks["AL"] - marks["PM"])) if {"AL", "PM"} <= marks.keys() else float(np.ptp(loc[:, 0]))
     height = float(np.ptp(heights))
     return {
         "Annulus circumference (3D)": polyline_length(ring),
@@ -194,9 +228,11 @@ def partition_measurements(part) -> dict:
     """Measurements available from a partition: the annulus ring, the free edge, leaflet areas.
 
     Leaflet areas are those of the atrial side, split into anterior (+y of the valve frame)
-    and posterior halves by the frame's y sign at each triangle's centroid.
+    and posterior halves by the frame's y sign at each triangle's centroid. One leaflet
+    alone (kind "leaflet") is all anterior or all posterior: only its whole area is given
+    (`ValveModel.measurements` names the halves after the leaflets).
     """
-    closed = part.kind in ("valve", "open-valve", "single-sheet") and len(part.annulus) > 8
+    closed = part.closed_rims and len(part.annulus) > 8
     out = {}
     if closed:
         out.update(ring_measurements(part.annulus, frame=part.frame.rotation if part.frame else None))
@@ -204,7 +240,7 @@ def partition_measurements(part) -> dict:
     atrial = part.atrial[0]
     areas = atrial.face_areas()
     out["Leaflet area (atrial) - all (3D)"] = float(areas.sum())
-    if part.frame is not None:
+    if part.frame is not None and part.kind != "leaflet":
         y = part.frame.to_local(atrial.face_centroids())[:, 1]
         out["Leaflet area (atrial) - anterior (3D)"] = float(areas[y > 0].sum())
         out["Leaflet area (atrial) - posterior (3D)"] = float(areas[y <= 0].sum())

@@ -104,6 +104,7 @@ class LeafletModel:
     partition: Partition | None = None
     measurements: dict = field(default_factory=dict)
     attributes: dict = field(default_factory=dict)  # name -> SpectralField (scalar point data)
+    landmarks: dict = field(default_factory=dict)  # A, P, AL, PM (3,) on a closed annulus, mm
 
     @property
     def medial(self) -> SpectralField:
@@ -214,6 +215,15 @@ class ValveModel:
             for name, leaf in self.leaflets.items():
                 for k, v in leaf.measurements.items():
                     out[f"{name} {k}"] = v
+            # Leaflets given apart: the valve's areas are theirs (SlicerHeart's anterior /
+            # posterior leaflet areas when the leaflets carry those names).
+            area = "Leaflet area (atrial) - {} (3D)"
+            whole = {n: l.measurements.get(area.format("all")) for n, l in self.leaflets.items()}
+            if all(v is not None for v in whole.values()):
+                out[area.format("all")] = float(sum(whole.values()))
+                for name in ("anterior", "posterior"):
+                    if name in whole:
+                        out[area.format(name)] = whole[name]
         surf = self.surfaces()
         t = surf["medial"].point_data["thickness"]
         a = surf["medial"].vertex_areas()
@@ -241,6 +251,7 @@ class ValveModel:
                              "annulus": l.annulus.to_dict(), "free_edge": l.free_edge.to_dict(),
                              "measurements": l.measurements,
                              "attributes": sorted(l.attributes),
+                             "landmarks": {k: np.asarray(v, float).tolist() for k, v in l.landmarks.items()},
                              "atrial_report": l.atrial.report.as_dict() if l.atrial.report else None,
                              "ventricular_report": l.ventricular.report.as_dict() if l.ventricular.report else None}
                          for n, l in self.leaflets.items()},
@@ -308,7 +319,8 @@ class ValveModel:
                 leaflets[n] = LeafletModel(
                     n, l["kind"], SpectralField(z[f"{n}/atrial"]), SpectralField(z[f"{n}/ventricular"]),
                     Boundary.from_dict(l["annulus"]), Boundary.from_dict(l["free_edge"]), tuple(l["omega_range"]),
-                    z[f"{n}/annulus_curve"], z[f"{n}/free_edge_curve"], None, l["measurements"], attrs)
+                    z[f"{n}/annulus_curve"], z[f"{n}/free_edge_curve"], None, l["measurements"], attrs,
+                    {k: np.array(v, float) for k, v in l.get("landmarks", {}).items()})
         return cls(settings, sq, rep, leaflets, doc.get("stage_reports", {}))
 
 
@@ -456,12 +468,11 @@ def analyze(mesh, settings: Settings | None = None, progress=None, point_data_at
                 "single_sheet": True,
                 "thickness": ("set to %.3f mm from settings" % s.single_sheet_thickness_mm)
                 if s.single_sheet_thickness_mm else "absent (single-sheet input: zero thickness)"}
-        omega_all = np.concatenate([part.annulus_eta_omega[:, 1], part.free_edge_eta_omega[:, 1]])
-        omega_range = (-np.pi, np.pi) if part.kind in ("valve", "open-valve") or \
-            (single and len(part.annulus) > 8 and part.report.get("omega_coverage", 0) > 0.9) \
-            else leaflet_omega_range(omega_all)
-        ann = Boundary.fit(part.annulus_eta_omega[:, 0], part.annulus_eta_omega[:, 1], s.boundary_harmonics, omega_range)
-        fre = Boundary.fit(part.free_edge_eta_omega[:, 0], part.free_edge_eta_omega[:, 1], s.boundary_harmonics, omega_range)
+        upper, lower = part.domain
+        omega_all = np.concatenate([upper[:, 1], lower[:, 1]])
+        omega_range = (-np.pi, np.pi) if part.closed_rims else leaflet_omega_range(omega_all)
+        ann = Boundary.fit(upper[:, 0], upper[:, 1], s.boundary_harmonics, omega_range)
+        fre = Boundary.fit(lower[:, 0], lower[:, 1], s.boundary_harmonics, omega_range)
         attrs = {}
         source = attribute_mesh if attribute_mesh is not None else m
         if attribute_mesh is not None and point_data_attributes and len(meshes) > 1:
@@ -483,7 +494,8 @@ def analyze(mesh, settings: Settings | None = None, progress=None, point_data_at
                     smp = deviation_samples(attribute_mesh, sq, rims, s.rim_band_mm, values=comp)
                 attrs[key] = fit_field(smp.eta, smp.omega, smp.deviation, smp.weight, s.spectral())
         leaflets[name] = LeafletModel(name, part.kind, fields_["atrial"], fields_["ventricular"], ann, fre,
-                                      omega_range, part.annulus, part.free_edge, part, {}, attrs)
+                                      omega_range, part.annulus, part.free_edge, part, {}, attrs,
+                                      dict(part.frame.landmarks) if part.frame else {})
 
     # ---- medial + measurements
     report(0.85, "medial surface and thickness")

@@ -26,6 +26,7 @@ ROLES = {
     "medial": "medial surface", "annulus": "annulus", "free_edge": "free edge",
     "measurements": "measurements", "parameters": "superquadric parameters",
     "spectrum_table": "power spectrum table", "spectrum_chart": "power spectrum",
+    "landmarks": "annulus landmarks",
 }
 
 
@@ -146,6 +147,15 @@ def update_curve_node(node, curve_lps: np.ndarray):
     return node
 
 
+def update_point_list_node(node, points_lps: dict):
+    """Replace a point list's control points by labelled points {label: (3,) LPS mm}."""
+    node.RemoveAllControlPoints()
+    for label, p in points_lps.items():
+        r, a, s = np.asarray(p, float) * _LPS_RAS
+        node.AddControlPointWorld(r, a, s, label)
+    return node
+
+
 def update_table_node(node, columns: dict):
     """Fill a table node: {column name: list of str or float}."""
     import vtk
@@ -188,9 +198,13 @@ def model_to_scene(scene, model, folder_name: str = "Mitral valve", level=None) 
                                         surfaces["medial"], "thickness", "vtkMRMLColorTableNodeFileViridis.txt",
                                         (float(np.floor(10 * t.min()) / 10), float(np.ceil(10 * t.max()) / 10)))
     leaf = model._main
+    closed = bool(np.isclose(np.ptp(leaf.omega_range), 2 * np.pi))
     for role, curve in (("annulus", leaf.annulus_curve), ("free_edge", leaf.free_edge_curve)):
-        cls = "vtkMRMLMarkupsClosedCurveNode" if leaf.kind in ("valve", "open-valve", "single-sheet") else "vtkMRMLMarkupsCurveNode"
+        cls = "vtkMRMLMarkupsClosedCurveNode" if closed else "vtkMRMLMarkupsCurveNode"
         nodes[role] = update_curve_node(_child_node_by_name(scene, sh, folder, cls, ROLES[role]), curve)
+    if leaf.landmarks:
+        nodes["landmarks"] = update_point_list_node(
+            _child_node_by_name(scene, sh, folder, "vtkMRMLMarkupsFiducialNode", ROLES["landmarks"]), leaf.landmarks)
     meas = model.measurements()
     nodes["measurements"] = update_table_node(
         _child_node_by_name(scene, sh, folder, "vtkMRMLTableNode", ROLES["measurements"]),

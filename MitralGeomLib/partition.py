@@ -6,7 +6,8 @@ ventricular, an obtuse one atrial. The labels are cleaned on the triangle adjace
 (uncertain near-perpendicular triangles take their neighbours' side, each side is kept as
 one connected region, islands are absorbed). Edges between the two sides (or the surface's
 own boundary loops) are the rims: the annulus (nearer the atrium, larger eta) and the free
-edge.
+edge. One leaflet alone has one rim loop: cut at its coaptation with the other leaflets
+(closed valve) or else at its omega extremes.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ class ValveFrame:
     origin: np.ndarray
     rotation: np.ndarray  # columns x, y, z in input coordinates
     anterior_inferred: bool = True
+    landmarks: dict = field(default_factory=dict)  # A, P, AL, PM on a closed annulus (`annulus_landmarks`)
 
     def to_local(self, points):
         return (np.asarray(points, float) - self.origin) @ self.rotation
@@ -56,6 +58,11 @@ class Partition:
     atrial, ventricular : (Mesh, vertex_map) sub-meshes and their input vertex indices
         (for a single sheet, both are the sheet)
     report : dict of figures (genus, loops, folded fraction, label counts, ...)
+    domain_edges : ((K, 2), (K, 2)) or None
+        Upper and lower edge, in (eta, omega), of the region the surface covers on the
+        superquadric, when they are not the annulus and the free edge: one leaflet of a
+        closed valve is cut at its coaptation with the others (anatomy), while the spectral
+        fields need edges that are functions of omega (cut at the omega extremes).
     """
 
     labels: np.ndarray
@@ -69,6 +76,17 @@ class Partition:
     frame: ValveFrame | None = None
     report: dict = field(default_factory=dict)
     rim_points: np.ndarray | None = None  # every rim vertex (commissural edges included)
+    domain_edges: tuple | None = None
+
+    @property
+    def closed_rims(self) -> bool:
+        """True when the annulus and free edge are closed loops (a whole valve)."""
+        return self.kind in ("valve", "open-valve") or bool(self.report.get("rims_closed", False))
+
+    @property
+    def domain(self) -> tuple[np.ndarray, np.ndarray]:
+        """(upper, lower) edges of the surface's (eta, omega) domain, each (K, 2)."""
+        return self.domain_edges or (self.annulus_eta_omega, self.free_edge_eta_omega)
 
 
 def _majority_fill(adj: sparse.csr_matrix, labels: np.ndarray, uncertain: np.ndarray, rounds: int = 50):
@@ -272,6 +290,7 @@ def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_p
 
     genus = (2 - chi) // 2 if closed and n_pieces == 1 else None
     report["genus"] = genus
+    coaptation = None
     if closed and n_pieces == 1 and genus == 1 and len(rim_loops) == 2 and coverage > 0.9:
         kind = "valve"
         eta_mean = [vertex_eta[l].mean() for l in rim_loops]
@@ -282,6 +301,10 @@ def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_p
         kind = "leaflet"
         ann, fre = _split_leaflet_rim(rim_loops[0], _axis_distance(sq, mesh.points), vertex_omega,
                                       mesh.points, other_leaflets)
+        coaptation = _split_at_coaptation(rim_loops[0], mesh.points, other_leaflets, vertex_omega)
+        if coaptation is not None:
+            domain_rims, (ann, fre) = (ann, fre), coaptation[:2]
+            report["coaptation_contact_mm"] = coaptation[2]
     elif not closed and len(loops) >= 2:
         kind = "open-valve"
         ann, fre = _rims_of_open_surface(mesh, loops, rim_loops, vertex_eta, vertex_omega)
@@ -296,15 +319,18 @@ def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_p
         raise MeshError("the partition found no " + ("atrial" if atrial[0].n_faces == 0 else "ventricular")
                         + " side; check that the superquadric was fitted to this surface.")
     closed_rims = kind in ("valve", "open-valve")
-    ann_pts = smooth_curve(mesh.points[ann] if ann.dtype.kind == "i" else ann, closed_rims)
-    fre_pts = smooth_curve(mesh.points[fre] if fre.dtype.kind == "i" else fre, closed_rims)
+    rims = [ann, fre] + (list(domain_rims) if kind == "leaflet" and coaptation is not None else [])
+    rims = [smooth_curve(mesh.points[r] if r.dtype.kind == "i" else r, closed_rims) for r in rims]
     if kind in ("valve", "leaflet"):
         # Rims drawn by the A/V label boundary wander across the cap with the noise of the
         # triangle normals; the cap's tip, fitted to all cap vertices nearby, does not.
         cap = valid & (np.abs(dots) < 0.8)
-        ann_pts, fre_pts = (smooth_curve(c, closed_rims) for c in cap_tips(mesh, sq, [ann_pts, fre_pts], cap))
+        rims = [smooth_curve(c, closed_rims) for c in cap_tips(mesh, sq, rims, cap)]
+    ann_pts, fre_pts = rims[:2]
     part = Partition(labels, kind, ann_pts, fre_pts,
                      _eta_omega(sq, ann_pts), _eta_omega(sq, fre_pts), atrial, ventricular, None, report)
+    if len(rims) == 4:
+        part.domain_edges = (_eta_omega(sq, rims[2]), _eta_omega(sq, rims[3]))
     part.frame = valve_frame(sq, part, anterior_point)
     report["anterior_inferred"] = part.frame.anterior_inferred
     part.rim_points = mesh.points[np.unique(np.concatenate(rim_loops))] if rim_loops else None
@@ -488,6 +514,52 @@ def _split_leaflet_rim(loop, vertex_radius, vertex_omega, points=None, neighbour
             _orient_and_start(trim(fre), vertex_omega, False))
 
 
+def _split_at_coaptation(loop, points, neighbours, vertex_omega, min_fraction: float = 0.15):
+    """Cut one leaflet's rim loop where it leaves the other leaflets: the free edge is the
+    longest stretch of the loop in contact with them (a closed valve's coaptation), the
+    annulus the rest.
+
+    Contact is told from no contact by Otsu's threshold on the loop's distances to the other
+    leaflets (a closed valve's free edge lies on them, its annulus a leaflet length away).
+    Returns (annulus, free_edge, threshold_mm), each arc ordered by increasing omega, or
+    None when there is no such contact (an open valve's leaflets meet only at the
+    commissures), so the caller keeps the omega-extreme cut.
+    """
+    if neighbours is None or len(neighbours) == 0 or len(loop) < 8:
+        return None
+    from scipy.spatial import cKDTree
+    from skimage.filters import threshold_otsu
+
+    rim = points[loop]
+    distance = cKDTree(neighbours).query(rim)[0]
+    threshold = float(threshold_otsu(distance))
+    touching = distance < threshold
+    if touching.all() or not touching.any():
+        return None
+    # the longest circular run of touching points, starting after a point that is not
+    n = len(loop)
+    order = (int(np.argmin(touching)) + np.arange(n)) % n
+    t = touching[order].astype(np.int8)
+    edges = np.diff(np.r_[0, t, 0])
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    k = int(np.argmax(ends - starts))
+    free = np.zeros(n, bool)
+    free[order[starts[k]:ends[k]]] = True
+    seg = np.linalg.norm(np.roll(rim, -1, axis=0) - rim, axis=1)
+    free_fraction = seg[free].sum() / seg.sum()
+    # A real coaptation is a long stretch lying on the other leaflets, far closer to them
+    # than the rest of the rim is.
+    if not (min_fraction <= free_fraction <= 1 - min_fraction) or \
+            np.median(distance[free]) > 0.25 * np.median(distance[~free]):
+        return None
+    # both arcs as runs along the loop, the annulus starting where the free edge ends
+    first = order[ends[k]] if ends[k] < n else order[0]
+    along = (first + np.arange(n)) % n
+    ann, fre = loop[along[~free[along]]], loop[along[free[along]]]
+    return (_orient_and_start(ann, vertex_omega, False), _orient_and_start(fre, vertex_omega, False),
+            threshold)
+
+
 def _rims_of_open_surface(mesh, loops, rim_loops, vertex_eta, vertex_omega):
     """Annulus / free edge of a surface cut open at one or both rims.
 
@@ -546,6 +618,7 @@ def _single_sheet(mesh, sq, vertex_eta, vertex_omega, valid, loops, report, ante
         ann = _orient_and_start(mapped[order[0]], vertex_omega, True)
         fre = _orient_and_start(mapped[order[-1]], vertex_omega, True)
         kind = "single-sheet"
+        report["rims_closed"] = True
     elif len(mapped) == 1 and report["omega_coverage"] < 0.9:
         ann, fre = _split_leaflet_rim(mapped[0], _axis_distance(sq, mesh.points), vertex_omega,
                                       mesh.points, other_leaflets)
@@ -565,7 +638,8 @@ def _single_sheet(mesh, sq, vertex_eta, vertex_omega, valid, loops, report, ante
 
 
 def valve_frame(sq: Superquadric, part: Partition, anterior_point=None) -> ValveFrame:
-    """z = superquadric axis (atrium up), x = its a1 axis (commissures), y anterior.
+    """z = superquadric axis (atrium up), x = its a1 axis (commissures), y anterior; with
+    the annulus landmarks when the annulus is a closed ring.
 
     Anterior is +y of the frame: towards ``anterior_point`` if given, otherwise the half
     whose leaflets are longer (the larger eta span between annulus and free edge), which
@@ -577,8 +651,7 @@ def valve_frame(sq: Superquadric, part: Partition, anterior_point=None) -> Valve
     if anterior_point is not None:
         flip = float((np.asarray(anterior_point, float) - origin) @ R[:, 1]) < 0
     else:
-        ann = part.annulus_eta_omega
-        fre = part.free_edge_eta_omega
+        ann, fre = part.domain
         grid = np.linspace(-np.pi, np.pi, 73)[:-1]
 
         def at(curve):
@@ -592,4 +665,9 @@ def valve_frame(sq: Superquadric, part: Partition, anterior_point=None) -> Valve
     if flip:
         R[:, 0] *= -1
         R[:, 1] *= -1
-    return ValveFrame(origin, R, inferred)
+    frame = ValveFrame(origin, R, inferred)
+    if part.closed_rims and len(part.annulus) > 8:
+        from .measures import annulus_landmarks
+
+        frame.landmarks = annulus_landmarks(part.annulus, R)
+    return frame

@@ -41,3 +41,13 @@ def sphere_mesh(radius: float, resolution: int):
     src.SetPhiResolution(resolution)
     src.Update()
     return mg.clean_mesh(from_vtk(src.GetOutput()))
+
+
+def node_set(inp_lines, name):
+    """Node numbers of an Abaqus *NSET."""
+    at = inp_lines.index(f"*NSET, NSET={name}") + 1
+    nodes = []
+    while at < len(inp_lines) and not inp_lines[at].startswith("*"):
+        nodes += [int(v) for v in inp_lines[at].split(",")]
+        at += 1
+    return nodes

@@ -8,6 +8,8 @@ from MitralGeomLib import imaging
 from MitralGeomLib.cli import main
 from MitralGeomLib.phantom import make_phantom_image
 
+from conftest import node_set
+
 SAMPLES = mg.sample_data_path()
 
 
@@ -176,3 +178,13 @@ def test_cli_segment_and_analyze_an_image(tmp_path, capsys):
     model = mg.ValveModel.load(res)
     assert set(model.leaflets) == {"anterior", "posterior"}
     assert 1.2 < model.measurements()["Mean thickness"] < 2.5  # voxel-thick echo leaflets
+    # FE node sets of a closed valve's leaflets: ANNULUS on the annulus label
+    from MitralGeomLib.export import export_model
+
+    inp = export_model(model, tmp_path / "fe", "abaqus")[0].read_text().splitlines()
+    image = imaging.read_image(lm)
+    ring_idx = np.argwhere(sitk.GetArrayFromImage(image) == 1)[:, ::-1]
+    ring = cKDTree([image.TransformIndexToPhysicalPoint(tuple(int(v) for v in i)) for i in ring_idx])
+    med = model.surfaces()["medial"]
+    to_ring = {name: ring.query(med.points[np.array(node_set(inp, name)) - 1])[0] for name in ("ANNULUS", "FREE_EDGE")}
+    assert np.median(to_ring["ANNULUS"]) <= 1.0 < np.median(to_ring["FREE_EDGE"])  # 2 voxels

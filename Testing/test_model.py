@@ -3,11 +3,14 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 import MitralGeomLib as mg
 from MitralGeomLib.cli import main
 from MitralGeomLib.export import export_model
 from MitralGeomLib.model import Settings, ValveModel, analyze
+
+from conftest import node_set
 
 
 def truth_thickness_and_medial_error(model, ph, s_range=(0.05, 0.95)):
@@ -49,13 +52,31 @@ def test_thickness_after_motion_and_with_noise(options, limit):
     assert t_rms < limit and m_rms < limit
 
 
-def test_two_leaflets_agree_with_the_whole(clean_model):
+def test_two_leaflets_agree_with_the_whole(clean_model, tmp_path):
     ph, whole = clean_model
     a = mg.make_phantom(leaflet="anterior")
     p = mg.make_phantom(leaflet="posterior")
     two = analyze({"anterior": a.mesh, "posterior": p.mesh})
     assert set(two.leaflets) == {"anterior", "posterior"}
     assert all(l.kind == "leaflet" for l in two.leaflets.values())
+    # the valve's leaflet areas are the leaflets' own
+    got = two.measurements()
+    area = "Leaflet area (atrial) - {} (3D)"
+    for name in ("anterior", "posterior"):
+        assert got[area.format(name)] == two.leaflets[name].measurements[area.format("all")]
+        assert area.format("anterior") not in two.leaflets[name].measurements
+    assert np.isclose(got[area.format("all")], got[area.format("anterior")] + got[area.format("posterior")])
+    # FE node sets: every ANNULUS node nearer the truth annulus than the truth free edge,
+    # and the other way round (each leaflet's medial grid has one boundary loop)
+    inp = export_model(two, tmp_path, "abaqus")[0].read_text().splitlines()
+    med = two.surfaces()["medial"]
+    truth_annulus = cKDTree(np.vstack([a.truth.rim_curve("annulus"), p.truth.rim_curve("annulus")]))
+    truth_free = cKDTree(np.vstack([a.truth.rim_curve("free_edge"), p.truth.rim_curve("free_edge")]))
+    for set_name, nearer, farther in (("ANNULUS", truth_annulus, truth_free), ("FREE_EDGE", truth_free, truth_annulus)):
+        nodes = np.array(node_set(inp, set_name)) - 1
+        pts = med.points[nodes]
+        assert len(nodes) > 100
+        assert np.mean(nearer.query(pts)[0] < farther.query(pts)[0]) >= 0.98, set_name
     from MitralGeomLib.model import thickness
 
     wsq, wleaf = whole.superquadric, whole._main
@@ -123,6 +144,8 @@ def test_save_load_round_trip_is_exact(clean_model, tmp_path):
         for name in a[k].point_data:
             assert np.array_equal(a[k].point_data[name], b[k].point_data[name])
     assert model.measurements() == back.measurements()
+    assert set(back._main.landmarks) == {"A", "P", "AL", "PM"}
+    assert all(np.array_equal(back._main.landmarks[k], v) for k, v in model._main.landmarks.items())
     assert back.superquadric.parameters() == model.superquadric.parameters()
     doc = json.loads((tmp_path / "r" / "model.json").read_text())
     assert doc["library_version"] == mg.__version__ and doc["settings"]["K"] == 16
@@ -147,7 +170,12 @@ def test_exports_parse_back(clean_model, tmp_path):
     assert len(sec["*ELEMENT"]) == med.n_faces
     thick = np.array([float(l.split(",")[1]) for l in sec["*NODAL THICKNESS"]])
     assert np.allclose(thick, med.point_data["thickness"], rtol=1e-8)
-    assert any("NSET=ANNULUS" in l for l in inp) and any("NSET=FREE_EDGE" in l for l in inp)
+    # a whole valve: the node sets are the medial grid's top and bottom rows
+    eta = med.point_data["eta"]
+    ann, free = np.array(node_set(inp, "ANNULUS")) - 1, np.array(node_set(inp, "FREE_EDGE")) - 1
+    assert len(ann) == len(free) == model.settings.n_omega
+    assert np.allclose(eta[ann], model._main.annulus(med.point_data["omega"][ann]), atol=1e-6)
+    assert np.allclose(eta[free], model._main.free_edge(med.point_data["omega"][free]), atol=1e-6)
     feb = ET.parse(export_model(model, tmp_path, "febio")[0]).getroot()
     assert feb.tag == "febio_spec"
     assert len(feb.findall("./Mesh/Nodes/node")) == med.n_points

@@ -65,6 +65,12 @@ def test_valve_model_into_one_folder_and_updated_in_place(scene):
     assert medial.GetDisplayNode().GetColorNodeID() == "vtkMRMLColorTableNodeFileViridis.txt"
     curve = slicer.util.arrayFromMarkupsControlPoints(nodes["annulus"])
     assert np.allclose(curve * [-1, -1, 1], model.partition.annulus)
+    marks = nodes["landmarks"]
+    assert marks.GetClassName() == "vtkMRMLMarkupsFiducialNode" and marks.GetNumberOfControlPoints() == 4
+    for i in range(4):
+        label = marks.GetNthControlPointLabel(i)
+        ras = np.array(marks.GetNthControlPointPositionWorld(i))
+        assert np.allclose(ras * [-1, -1, 1], model.partition.frame.landmarks[label])
     table = nodes["measurements"].GetTable()
     meas = model.measurements()
     got = {table.GetValue(i, 0).ToString(): table.GetValue(i, 1).ToDouble() for i in range(table.GetNumberOfRows())}

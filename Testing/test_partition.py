@@ -5,7 +5,7 @@ from scipy.spatial import cKDTree
 
 import MitralGeomLib as mg
 from MitralGeomLib import imaging
-from MitralGeomLib.measures import partition_measurements, ring_measurements
+from MitralGeomLib.measures import annulus_landmarks, partition_measurements, ring_measurements
 from MitralGeomLib.partition import partition
 from MitralGeomLib.superquadric import fit
 
@@ -80,6 +80,21 @@ def test_valve_frame_points_to_anterior_and_commissures(clean_case):
     given = partition(ph.mesh, fitted(ph.mesh), anterior_point=[0, -30.0, 0])
     assert given.frame.rotation[:, 1] @ np.array([0, 1.0, 0]) < -0.99
     assert not given.frame.anterior_inferred
+    # landmarks: on the annulus, where the phantom puts them (anterior at omega = pi/2; seen
+    # from the atrium, AL at 9 o'clock = omega pi) up to the fitted frame's few degrees
+    truth_ring = ph.truth.rim_curve("annulus", 4000, sq)
+    on_truth = annulus_landmarks(truth_ring, part.frame.rotation)
+    marks = part.frame.landmarks
+    for name, omega in (("A", np.pi / 2), ("P", -np.pi / 2), ("PM", 0.0), ("AL", np.pi)):
+        assert np.linalg.norm(marks[name] - on_truth[name]) < 0.1, name
+        got_omega = ph.truth.superquadric.parameters_of(marks[name][None])[1][0]
+        assert abs(np.angle(np.exp(1j * (got_omega - omega)))) < np.radians(8), name
+    got = partition_measurements(part)
+    assert np.isclose(np.linalg.norm(marks["A"] - marks["P"]), got["A-P distance"], rtol=1e-3)
+    assert np.isclose(np.linalg.norm(marks["AL"] - marks["PM"]), got["AL-PM distance"], rtol=1e-3)
+    # the other anterior: A and P trade places, and so do the commissures
+    assert np.linalg.norm(given.frame.landmarks["A"] - marks["P"]) < 0.15
+    assert np.linalg.norm(given.frame.landmarks["AL"] - marks["PM"]) < 0.15
 
 
 def test_measurements_match_truth_definition(clean_case):
@@ -110,6 +125,40 @@ def test_leaflets_analysed_apart_over_one_superquadric():
         assert label_accuracy(part, ph) >= 0.995
         ann, free = rim_error(part, ph, sq)
         assert ann < 0.1 and free < 0.1
+
+
+def test_leaflet_cut_at_its_coaptation_with_the_other():
+    """A closed valve: the other leaflet lies on this one's free edge. The rim is cut where
+    it leaves the other leaflet; the spectral domain keeps the omega-extreme cut."""
+    ph = mg.make_phantom(leaflet="anterior")
+    sq = fitted(ph.mesh)
+    truth_free = ph.truth.rim_curve("free_edge", 4000, sq)
+    # the partner: a sheet hanging from the free edge, away from the annulus
+    drop = -ph.truth.superquadric.axis
+    partner = np.vstack([truth_free + t * drop for t in np.linspace(0.2, 6.0, 12)])
+    part = partition(ph.mesh, sq, other_leaflets=partner)
+    assert part.kind == "leaflet" and part.report["coaptation_contact_mm"] > 0
+    assert label_accuracy(part, ph) >= 0.995
+    w0, w1 = ph.truth.omega_range
+    inner = w0 + 0.1 * (w1 - w0), w1 - 0.1 * (w1 - w0)
+    for curve, which in ((part.annulus, "annulus"), (part.free_edge, "free_edge")):
+        omega = ph.truth.superquadric.parameters_of(curve)[1]
+        sel = (omega > inner[0]) & (omega < inner[1])
+        assert np.ptp(omega[sel]) > 0.75 * (w1 - w0)  # the arc spans the leaflet
+        d = cKDTree(ph.truth.rim_curve(which, 4000, sq)).query(curve[sel])[0]
+        assert d.mean() < 0.1, which
+    # domain edges: functions of omega over the whole leaflet, annulus above free edge
+    upper, lower = part.domain
+    assert part.domain_edges is not None
+    vertex_omega = np.sort(sq.parameters_of(ph.mesh.points)[1])
+    span = 2 * np.pi - np.diff(np.r_[vertex_omega, vertex_omega[0] + 2 * np.pi]).max()
+    for edge in (upper, lower):
+        assert np.diff(np.unwrap(edge[:, 1])).min() > -0.02  # no fold back beyond the smoothing's
+        assert np.ptp(np.unwrap(edge[:, 1])) > 0.75 * span
+    assert upper[:, 0].mean() > lower[:, 0].mean()
+    # without contact (open valve: the partner far below) the omega-extreme cut is kept
+    apart = partition(ph.mesh, sq, other_leaflets=partner + 20.0 * drop)
+    assert "coaptation_contact_mm" not in apart.report and apart.domain_edges is None
 
 
 def test_single_sheet_is_passed_on_as_medial():
@@ -154,6 +203,12 @@ def test_kaiser_rings_agree_with_direct_computation(name):
     near_minor = np.abs(planar[:, 0]) < 0.5
     assert abs(got["A-P distance"] - np.ptp(planar[near_minor, 1])) < 0.5
     assert got["AL-PM distance"] > got["A-P distance"]
+    # landmarks on the ring (within its 1-mm point spacing), as far apart as the distances
+    marks = annulus_landmarks(r)
+    dense = mg.measures.resample_closed(r, 20000)
+    assert all(cKDTree(dense).query(p)[0] < 0.05 for p in marks.values())
+    assert np.isclose(np.linalg.norm(marks["A"] - marks["P"]), got["A-P distance"], rtol=1e-3)
+    assert np.isclose(np.linalg.norm(marks["AL"] - marks["PM"]), got["AL-PM distance"], rtol=1e-3)
 
 
 @pytest.fixture(scope="module", params=["gt", "pred"])
@@ -181,10 +236,19 @@ def test_real_closed_valve_leaflets_partitioned_and_fused_refused(mvtool):
         part = partition(mesh, sq, other_leaflets=others)
         assert part.kind == "leaflet"
         assert part.report["label_counts"]["atrial"] > 0.3 * mesh.n_faces
+        # the leaflets meet at the coaptation: the free edge lies on the other leaflet
+        assert part.report["coaptation_contact_mm"] > 0
+        assert cKDTree(others).query(part.free_edge)[0].mean() < 6 * voxel
         d = tree.query(part.annulus)[0]
+        # Where the segmented leaflet itself comes within 2 voxels of the annulus label
+        # (leaflet vertices within 3 voxels of the curve), the curve must too. The manual
+        # segmentation reaches it all along; the network's posterior leaflet ends 2-4 mm
+        # short of the ring over a tenth of its annulus.
+        near = cKDTree(mesh.points).query_ball_point(part.annulus, 3 * voxel)
+        reach = np.array([tree.query(mesh.points[i])[0].min() <= 2 * voxel for i in near])
+        assert reach.mean() >= (1.0 if name == "gt" else 0.85)
+        assert d[reach].mean() <= 2 * voxel
         assert np.median(d) <= 2 * voxel
-        if name == "gt":
-            assert d.mean() <= 2 * voxel
     fused_mask = sitk.Cast((image >= 2) & (image <= 3), sitk.sitkUInt8)
     fused = imaging.mask_surface(fused_mask).split_components()[0]
     with pytest.raises(mg.MeshError, match="genus"):
