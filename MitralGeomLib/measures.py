@@ -147,6 +147,42 @@ def _landmarks_of(even: np.ndarray, loc: np.ndarray) -> dict:
     return out
 
 
+def join_arcs(arcs, max_gap_fraction: float = 0.1) -> np.ndarray | None:
+    """One closed ring from open arcs that run around it (the annulus parts of leaflets
+    given apart), or None when they do not close up.
+
+    Each next arc is the remaining one, either way round, whose start is nearest the ring's
+    end; the gaps (the commissures, where no leaflet's annulus part reaches) are bridged by
+    straight segments and must each be shorter than ``max_gap_fraction`` of the ring.
+    """
+    arcs = [np.asarray(a, float) for a in arcs if len(a) >= 2]
+    if len(arcs) < 2:
+        return None
+    ring, rest, gaps = arcs[0], arcs[1:], []
+    while rest:
+        gap, i, arc = min(((float(np.linalg.norm(c[0] - ring[-1])), i, c)
+                           for i, a in enumerate(rest) for c in (a, a[::-1])), key=lambda t: t[0])
+        gaps.append(gap)
+        ring = np.vstack([ring, arc])
+        rest.pop(i)
+    gaps.append(float(np.linalg.norm(ring[0] - ring[-1])))
+    return ring if max(gaps) <= max_gap_fraction * polyline_length(ring) else None
+
+
+def ring_valve_frame(ring: np.ndarray, below=None, anterior=None) -> np.ndarray:
+    """Right-handed valve frame (columns x, y, z) of an annulus ring: z its plane normal,
+    towards the atrium (away from the points ``below``, e.g. the free edges); x its long
+    in-plane axis (commissural); y towards the points ``anterior`` (e.g. the anterior
+    leaflet's annulus part). Without them the signs are arbitrary."""
+    rf = ring_frame(resample_closed(ring, 720))  # even spacing: arcs may be sampled differently
+    x, y, z = rf.x, rf.y, rf.z
+    if below is not None and (np.mean(below, axis=0) - rf.origin) @ z > 0:
+        z, y = -z, -y
+    if anterior is not None and (np.mean(anterior, axis=0) - rf.origin) @ y < 0:
+        x, y = -x, -y
+    return np.stack([x, y, z], 1)
+
+
 def minimal_surface_area(ring: np.ndarray, n_rings: int = 24, iterations: int = 400) -> float:
     """Area of a soap film spanning a closed curve (a disc relaxed by area-minimising flow).
 

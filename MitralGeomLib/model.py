@@ -20,7 +20,8 @@ import numpy as np
 
 from ._version import __version__
 from .errors import InputError, MitralGeomError, StageError
-from .measures import UNITS, partition_measurements
+from .measures import (UNITS, annulus_landmarks, join_arcs, partition_measurements, ring_measurements,
+                       ring_valve_frame)
 from .mesh import Mesh, join_meshes
 from .partition import Partition, partition
 from .reconstruct import band_solid, counts_for_edge, side_surface
@@ -206,12 +207,47 @@ class ValveModel:
         return join_meshes(parts)
 
     # -------------------------------------------------------- measurements
+    def annulus_ring(self) -> tuple[np.ndarray, np.ndarray | None] | None:
+        """(ring (K, 3), valve frame (3, 3)) of the whole annulus, or None.
+
+        A whole valve's annulus curve with the partition's frame (None after loading from
+        disk, which keeps the curve but not the partition); for leaflets given apart,
+        their annulus parts joined across the commissures (`measures.join_arcs`) in the
+        ring's own frame (`measures.ring_valve_frame`): atrium away from the free edges,
+        anterior towards the leaflet named "anterior", else the one with the larger area.
+        """
+        leaves = list(self.leaflets.values())
+        if len(leaves) == 1:
+            leaf = leaves[0]
+            if not np.isclose(np.ptp(leaf.omega_range), 2 * np.pi):
+                return None
+            part = leaf.partition
+            return leaf.annulus_curve, part.frame.rotation if part is not None and part.frame else None
+        ring = join_arcs([l.annulus_curve for l in leaves])
+        if ring is None:
+            return None
+        area = "Leaflet area (atrial) - all (3D)"
+        anterior = self.leaflets.get("anterior") or max(leaves, key=lambda l: l.measurements.get(area, 0.0))
+        frame = ring_valve_frame(ring, below=np.vstack([l.free_edge_curve for l in leaves]),
+                                 anterior=anterior.annulus_curve)
+        return ring, frame
+
+    def landmarks(self) -> dict:
+        """Annulus landmarks A, P, AL, PM (mm), see `measures.annulus_landmarks`."""
+        if len(self.leaflets) == 1:
+            return dict(self._main.landmarks)
+        joined = self.annulus_ring()
+        return annulus_landmarks(*joined) if joined is not None else {}
+
     def measurements(self) -> dict:
         """Metric -> value (mm, mm*mm, %), see `measures.UNITS`."""
         out = {}
         if len(self.leaflets) == 1:
             out.update(self._main.measurements)
         else:
+            joined = self.annulus_ring()
+            if joined is not None:
+                out.update(ring_measurements(*joined))
             for name, leaf in self.leaflets.items():
                 for k, v in leaf.measurements.items():
                     out[f"{name} {k}"] = v

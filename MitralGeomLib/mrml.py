@@ -198,13 +198,17 @@ def model_to_scene(scene, model, folder_name: str = "Mitral valve", level=None) 
                                         surfaces["medial"], "thickness", "vtkMRMLColorTableNodeFileViridis.txt",
                                         (float(np.floor(10 * t.min()) / 10), float(np.ceil(10 * t.max()) / 10)))
     leaf = model._main
+    ring = model.annulus_ring()
     closed = bool(np.isclose(np.ptp(leaf.omega_range), 2 * np.pi))
-    for role, curve in (("annulus", leaf.annulus_curve), ("free_edge", leaf.free_edge_curve)):
-        cls = "vtkMRMLMarkupsClosedCurveNode" if closed else "vtkMRMLMarkupsCurveNode"
+    # the whole annulus when there is one (leaflets given apart: their annulus parts joined)
+    for role, curve, is_closed in (("annulus", ring[0] if ring is not None else leaf.annulus_curve, ring is not None),
+                                   ("free_edge", leaf.free_edge_curve, closed)):
+        cls = "vtkMRMLMarkupsClosedCurveNode" if is_closed else "vtkMRMLMarkupsCurveNode"
         nodes[role] = update_curve_node(_child_node_by_name(scene, sh, folder, cls, ROLES[role]), curve)
-    if leaf.landmarks:
+    landmarks = model.landmarks()
+    if landmarks:
         nodes["landmarks"] = update_point_list_node(
-            _child_node_by_name(scene, sh, folder, "vtkMRMLMarkupsFiducialNode", ROLES["landmarks"]), leaf.landmarks)
+            _child_node_by_name(scene, sh, folder, "vtkMRMLMarkupsFiducialNode", ROLES["landmarks"]), landmarks)
     meas = model.measurements()
     nodes["measurements"] = update_table_node(
         _child_node_by_name(scene, sh, folder, "vtkMRMLTableNode", ROLES["measurements"]),

@@ -552,8 +552,15 @@ def _split_at_coaptation(loop, points, neighbours, vertex_omega, min_fraction: f
     if not (min_fraction <= free_fraction <= 1 - min_fraction) or \
             np.median(distance[free]) > 0.25 * np.median(distance[~free]):
         return None
+    # Otsu's cut lies halfway up the commissures, where the rim runs from the annulus down
+    # to the coaptation; the annulus goes on until the rim first touches the other leaflets.
+    touch = 2.0 * float(np.median(distance[free]))
+    run = order[starts[k]:ends[k]]
+    contact = np.flatnonzero(distance[run] <= touch)
+    free[:] = False
+    free[run[contact[0]:contact[-1] + 1]] = True
     # both arcs as runs along the loop, the annulus starting where the free edge ends
-    first = order[ends[k]] if ends[k] < n else order[0]
+    first = run[contact[-1] + 1] if contact[-1] + 1 < len(run) else order[ends[k] % n]
     along = (first + np.arange(n)) % n
     ann, fre = loop[along[~free[along]]], loop[along[free[along]]]
     return (_orient_and_start(ann, vertex_omega, False), _orient_and_start(fre, vertex_omega, False),

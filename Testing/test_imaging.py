@@ -188,3 +188,19 @@ def test_cli_segment_and_analyze_an_image(tmp_path, capsys):
     med = model.surfaces()["medial"]
     to_ring = {name: ring.query(med.points[np.array(node_set(inp, name)) - 1])[0] for name in ("ANNULUS", "FREE_EDGE")}
     assert np.median(to_ring["ANNULUS"]) <= 1.0 < np.median(to_ring["FREE_EDGE"])  # 2 voxels
+    # The annulus joined from the two leaflets' annulus parts against the annulus label's
+    # inner edge (where the leaflets hinge): per 2-degree sector about the label's centroid,
+    # the voxels within 1 mm of the smallest radius. Ours runs ~1 mm inside it.
+    got = model.measurements()
+    pts = np.array([image.TransformIndexToPhysicalPoint(tuple(int(v) for v in i)) for i in ring_idx])
+    centre = pts.mean(0)
+    u = np.linalg.svd(pts - centre, full_matrices=False)[2]
+    planar = (pts - centre) @ u[:2].T
+    sector = np.floor((np.arctan2(planar[:, 1], planar[:, 0]) + np.pi) / np.radians(2)).astype(int)
+    radius = np.hypot(*planar.T)
+    inner = np.array([pts[(sector == k) & (radius < radius[sector == k].min() + 1.0)].mean(0) for k in np.unique(sector)])
+    label_edge = mg.measures.ring_measurements(inner)
+    for key in ("Annulus circumference (3D)", "A-P distance", "AL-PM distance"):
+        assert abs(got[key] / label_edge[key] - 1) < 0.08, (key, got[key], label_edge[key])
+    assert abs(got["Annulus height"] - label_edge["Annulus height"]) < 1.5  # 3 voxels
+    assert set(model.landmarks()) == {"A", "P", "AL", "PM"}

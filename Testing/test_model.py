@@ -66,6 +66,20 @@ def test_two_leaflets_agree_with_the_whole(clean_model, tmp_path):
         assert got[area.format(name)] == two.leaflets[name].measurements[area.format("all")]
         assert area.format("anterior") not in two.leaflets[name].measurements
     assert np.isclose(got[area.format("all")], got[area.format("anterior")] + got[area.format("posterior")])
+    # the annulus parts joined across the commissures into one ring: the whole phantom's
+    # annulus but for the commissure gaps (0.12 rad of the phantom, plus the cut ends)
+    truth = ph.truth.measurements()
+    for key, rtol in (("Annulus circumference (3D)", 0.01), ("Annulus area (2D)", 0.015),
+                      ("Annulus area (3D)", 0.015), ("A-P distance", 0.01), ("AL-PM distance", 0.03)):
+        assert abs(got[key] - truth[key]) <= rtol * truth[key], (key, got[key], truth[key])
+    assert 0.8 * truth["Annulus height"] < got["Annulus height"] <= truth["Annulus height"]  # the low commissures are in the gaps
+    marks = two.landmarks()
+    for name, direction in (("A", [0, 1, 0]), ("P", [0, -1, 0]), ("PM", [1, 0, 0]), ("AL", [-1, 0, 0])):
+        assert marks[name] @ np.array(direction, float) / np.linalg.norm(marks[name][:2]) > 0.99, name
+    two.save(tmp_path / "two")
+    back = ValveModel.load(tmp_path / "two")
+    assert back.measurements() == got
+    assert all(np.array_equal(back.landmarks()[k], v) for k, v in marks.items())
     # FE node sets: every ANNULUS node nearer the truth annulus than the truth free edge,
     # and the other way round (each leaflet's medial grid has one boundary loop)
     inp = export_model(two, tmp_path, "abaqus")[0].read_text().splitlines()

@@ -86,6 +86,22 @@ def test_valve_model_into_one_folder_and_updated_in_place(scene):
     assert {r: n.GetID() for r, n in again.items()} == {r: n.GetID() for r, n in nodes.items()}
 
 
+def test_leaflets_given_apart_show_the_joined_annulus(scene):
+    from MitralGeomLib import mrml
+
+    parts = {name: mg.make_phantom(n_omega=120, n_s=20, leaflet=name).mesh for name in ("anterior", "posterior")}
+    model = mg.analyze(parts, mg.Settings(K=6, L=12))
+    nodes = mrml.model_to_scene(scene, model, "Two leaflets")
+    assert nodes["annulus"].GetClassName() == "vtkMRMLMarkupsClosedCurveNode"
+    ring = slicer.util.arrayFromMarkupsControlPoints(nodes["annulus"]) * [-1, -1, 1]
+    assert np.allclose(ring, model.annulus_ring()[0])
+    marks = nodes["landmarks"]
+    got = {marks.GetNthControlPointLabel(i): np.array(marks.GetNthControlPointPositionWorld(i)) * [-1, -1, 1]
+           for i in range(marks.GetNumberOfControlPoints())}
+    assert got.keys() == {"A", "P", "AL", "PM"}
+    assert all(np.allclose(got[k], v) for k, v in model.landmarks().items())
+
+
 def test_model_kept_in_scene_survives_save_and_reload(scene, tmp_path):
     from MitralGeomLib import mrml
 
