@@ -6,8 +6,8 @@ its own: "Annulus circumference (3D)", "A-P distance", "AL-PM distance", "Annulu
 "Annulus area (2D)" / "(3D)", "Leaflet area (atrial) - <segment> (3D)", areas in mm*mm.
 Two definitions differ: SlicerHeart takes A-P and AL-PM between annulus points it places
 (or the user moves), here between the points where the ring crosses the valve frame's y and
-x axis lines through its centroid (`annulus_landmarks`); and its 3-D annulus area is a thin-plate "soap bubble", here a
-minimal surface. Metrics it does not have (free edge, AHCWR, leaflet length, thickness)
+x axis lines through its centroid (`annulus_landmarks`); and its 3-D annulus area is a
+thin-plate "soap bubble", here a minimal surface. Metrics it does not have (free edge, AHCWR, leaflet length, thickness)
 keep descriptive names.
 """
 
@@ -112,22 +112,19 @@ def _crossings(local_xy: np.ndarray, direction: int) -> tuple[np.ndarray, np.nda
     return crosses, t, pos
 
 
-#: Annulus landmarks, SlicerHeart's mitral names: anterior and posterior points,
-#: anterolateral and posteromedial commissures.
-LANDMARKS = ("A", "P", "AL", "PM")
-
-
 def annulus_landmarks(ring: np.ndarray, frame: np.ndarray | None = None, n: int = 720) -> dict:
-    """A, P, AL and PM points on a closed annulus ring (mm, input coordinates).
+    """A, P, AL and PM points on a closed annulus ring (mm, input coordinates): SlicerHeart's
+    names for the anterior and posterior points and the anterolateral and posteromedial
+    commissures.
 
     They are where the ring, seen along the valve axis (the frame's z; without a frame its
     plane normal, and the signs are arbitrary), crosses the y (A at +y, P at -y) and x axis
     lines through its centroid; "A-P distance" and "AL-PM distance" are the distances
-    between them. The valve frame is right-handed (x = y cross
-    z, z towards the atrium, y anterior), so seen from the atrium with anterior at 12
-    o'clock +x is at 3 o'clock: the posteromedial commissure in a patient's coordinates
-    (LPS or RAS). In mirrored data or data without patient orientation AL and PM swap
-    with the handedness, and A / P are only as right as the frame's anterior direction.
+    between them. The valve frame is right-handed (x = y cross z, z towards the atrium, y
+    anterior), so seen from the atrium with anterior at 12 o'clock +x is at 3 o'clock: the
+    posteromedial commissure in a patient's coordinates (LPS or RAS). In mirrored data or
+    data without patient orientation AL and PM swap with the handedness, and A / P are
+    only as right as the frame's anterior direction.
     """
     even = resample_closed(np.asarray(ring, float), n)
     return _landmarks_of(even, ring_frame(even, frame).local(even)[:, :2])
