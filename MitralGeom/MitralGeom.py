@@ -106,6 +106,7 @@ class MitralGeomParameterNode:
     resultName: str = "Mitral valve"
     level: Annotated[float, WithinRange(0.5, 1.0)] = 1.0
     exportFormat: str = "abaqus"
+    exportMinThicknessMm: Annotated[float, WithinRange(0.0, 2.0)] = 0.0  # 0: refuse shells with thickness <= 0
     populationFolders: str = ""
     mode: Annotated[int, WithinRange(0, 20)] = 0
     modeSd: Annotated[float, WithinRange(-3.0, 3.0)] = 2.0
@@ -261,7 +262,7 @@ class MitralGeomWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         p = self._parameterNode
         with slicer.util.tryWithErrorDisplay("Export failed.", waitCursor=True):
             files = self.logic.export(p.resultName, self.ui.exportDirectoryButton.directory, p.exportFormat,
-                                      p.level if p.level < 1.0 else None)
+                                      p.level if p.level < 1.0 else None, p.exportMinThicknessMm or None)
             self.ui.statusLabel.text = f"Wrote {len(files)} file(s) to {self.ui.exportDirectoryButton.directory}"
 
 
@@ -432,12 +433,12 @@ class MitralGeomLogic(ScriptedLoadableModuleLogic):
             raise ValueError("Compute the population mean first.")
         return mrml.model_to_scene(slicer.mrmlScene, population.model_along_mode(mode, standardDeviations), name)
 
-    def export(self, resultName: str, directory: str, fmt: str = "abaqus", level=None) -> list:
+    def export(self, resultName: str, directory: str, fmt: str = "abaqus", level=None, minThicknessMm=None) -> list:
         from MitralGeomLib import mrml
         from MitralGeomLib.export import export_model
 
         model = mrml.model_from_scene(slicer.mrmlScene, resultName)
-        return export_model(model, directory, fmt, level)
+        return export_model(model, directory, fmt, level, min_thickness_mm=minThicknessMm)
 
 
 #

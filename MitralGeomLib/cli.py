@@ -194,7 +194,7 @@ def cmd_export(args) -> int:
 
     model = ValveModel.load(args.result)
     out = Path(args.out) if args.out else Path(args.result) / f"export_{args.format}"
-    files = export_model(model, out, args.format, level=args.level)
+    files = export_model(model, out, args.format, level=args.level, min_thickness_mm=args.min_thickness)
     for f in files:
         print(f"wrote {f}")
     return EXIT_OK
@@ -387,6 +387,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", choices=["abaqus", "febio", "stl", "vtp", "vtk", "ply", "obj"], required=True)
     p.add_argument("--out", help="output folder (default RESULT/export_FORMAT)")
     p.add_argument("--level", type=float, help="level of detail: energy fraction in (0, 1]")
+    p.add_argument("--min-thickness", type=float, metavar="MM",
+                   help="FE formats: raise thinner shell nodes to MM (without it, a thickness <= 0 is refused)")
     p.set_defaults(run=cmd_export)
     return parser
 

@@ -65,16 +65,44 @@ def _rim_node_sets(medial: Mesh, rims=None):
     return np.sort(np.concatenate(ann)), np.sort(np.concatenate(free))
 
 
-def write_abaqus(medial: Mesh, path, name: str = "MitralValve", rims=None) -> Path:
-    """Abaqus input deck: S3 shells of the medial surface with nodal thickness (mm);
-    node sets ANNULUS / FREE_EDGE from ``rims`` (see `_rim_node_sets`)."""
+def shell_thickness(medial: Mesh, min_thickness_mm: float | None = None) -> tuple[np.ndarray, int]:
+    """Nodal shell thickness (mm) of a medial mesh and how many nodes were raised to
+    ``min_thickness_mm``.
+
+    Shell solvers reject a thickness <= 0. Where the model's two sides cross (at the edges of
+    a poorly fitted domain, e.g. a closed valve's leaflets) the thickness is negative; such
+    a mesh is refused unless a floor is given.
+    """
     if "thickness" not in medial.point_data:
         raise InputError("the medial mesh has no 'thickness' point data; export the medial surface of a model.")
-    path = Path(path)
     t = np.asarray(medial.point_data["thickness"], float)
+    if not np.isfinite(t).all():
+        raise InputError(f"{int((~np.isfinite(t)).sum())} medial node(s) have no finite thickness.")
+    if min_thickness_mm is not None:
+        if not min_thickness_mm > 0:
+            raise InputError(f"the minimum shell thickness must be positive, got {min_thickness_mm!r} mm.")
+        low = t < min_thickness_mm
+        return np.maximum(t, min_thickness_mm), int(low.sum())
+    bad = t <= 0
+    if bad.any():
+        raise InputError(f"{int(bad.sum())} of {len(t)} medial nodes ({bad.mean():.1%}) have a thickness <= 0 "
+                         f"(down to {t.min():.2f} mm), where the model's atrial and ventricular sides cross; a "
+                         "shell solver rejects them. Give a floor (min_thickness_mm, --min-thickness on the "
+                         "command line) to raise them to it, or check the model near the leaflet edges.")
+    return t, 0
+
+
+def write_abaqus(medial: Mesh, path, name: str = "MitralValve", rims=None,
+                 min_thickness_mm: float | None = None) -> Path:
+    """Abaqus input deck: S3 shells of the medial surface with nodal thickness (mm, see
+    `shell_thickness`); node sets ANNULUS / FREE_EDGE from ``rims`` (see `_rim_node_sets`)."""
+    path = Path(path)
+    t, raised = shell_thickness(medial, min_thickness_mm)
     ann, free = _rim_node_sets(medial, rims)
-    lines = ["*HEADING", f"{name}: medial surface, S3 shells, nodal thickness in mm (MitralGeom)",
-             f"*PART, NAME={name}", "*NODE"]
+    lines = ["*HEADING", f"{name}: medial surface, S3 shells, nodal thickness in mm (MitralGeom)"]
+    if raised:
+        lines.append(f"** {raised} node(s) thinner than {min_thickness_mm:g} mm raised to it")
+    lines += [f"*PART, NAME={name}", "*NODE"]
     lines += [f"{i + 1}, {x:.9g}, {y:.9g}, {z:.9g}" for i, (x, y, z) in enumerate(medial.points)]
     lines.append("*ELEMENT, TYPE=S3, ELSET=LEAFLETS")
     lines += [f"{i + 1}, {a + 1}, {b + 1}, {c + 1}" for i, (a, b, c) in enumerate(medial.faces)]
@@ -89,14 +117,14 @@ def write_abaqus(medial: Mesh, path, name: str = "MitralValve", rims=None) -> Pa
     return _atomic_write_text(path, "\n".join(lines) + "\n")
 
 
-def write_febio(medial: Mesh, path, rims=None) -> Path:
-    """FEBio 4.0 model: tri3 shells of the medial surface with per-node shell thickness;
-    node sets annulus / free_edge from ``rims`` (see `_rim_node_sets`)."""
-    if "thickness" not in medial.point_data:
-        raise InputError("the medial mesh has no 'thickness' point data; export the medial surface of a model.")
+def write_febio(medial: Mesh, path, rims=None, min_thickness_mm: float | None = None) -> Path:
+    """FEBio 4.0 model: tri3 shells of the medial surface with per-node shell thickness (mm,
+    see `shell_thickness`); node sets annulus / free_edge from ``rims`` (see `_rim_node_sets`)."""
     path = Path(path)
-    t = np.asarray(medial.point_data["thickness"], float)
+    t, raised = shell_thickness(medial, min_thickness_mm)
     root = ET.Element("febio_spec", version="4.0")
+    if raised:
+        root.append(ET.Comment(f" {raised} node(s) thinner than {min_thickness_mm:g} mm raised to it "))
     ET.SubElement(root, "Module", type="solid")
     mat = ET.SubElement(ET.SubElement(root, "Material"), "material", id="1", name="leaflet", type="neo-Hookean")
     ET.SubElement(mat, "E").text = "1.0"
@@ -121,20 +149,23 @@ def write_febio(medial: Mesh, path, rims=None) -> Path:
     return _atomic_write_text(path, ET.tostring(root, encoding="unicode", xml_declaration=True))
 
 
-def export_model(model, directory, fmt: str, level=None) -> list[Path]:
-    """Write a model's surfaces in one format into ``directory``; returns the files."""
+def export_model(model, directory, fmt: str, level=None, min_thickness_mm: float | None = None) -> list[Path]:
+    """Write a model's surfaces in one format into ``directory``; returns the files.
+    ``min_thickness_mm`` is the floor for FE shell thickness (`shell_thickness`)."""
     if fmt not in FORMATS:
         raise InputError(f"unknown export format {fmt!r}; use one of {', '.join(FORMATS)}.")
     directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
     surfaces = model.surfaces(level)
     medial = surfaces["medial"]
+    if fmt in ("abaqus", "febio"):
+        shell_thickness(medial, min_thickness_mm)  # refused before anything is written
+    directory.mkdir(parents=True, exist_ok=True)
     rims = ([leaf.annulus_curve for leaf in model.leaflets.values()],
             [leaf.free_edge_curve for leaf in model.leaflets.values()])
     if fmt == "abaqus":
-        return [write_abaqus(medial, directory / "medial_shells.inp", rims=rims)]
+        return [write_abaqus(medial, directory / "medial_shells.inp", rims=rims, min_thickness_mm=min_thickness_mm)]
     if fmt == "febio":
-        return [write_febio(medial, directory / "medial_shells.feb", rims=rims)]
+        return [write_febio(medial, directory / "medial_shells.feb", rims=rims, min_thickness_mm=min_thickness_mm)]
     out = [write_mesh(m, directory / f"{name.replace('/', '_')}.{fmt}") for name, m in surfaces.items()]
     out.append(write_mesh(model.closed_solid(level), directory / f"closed_solid.{fmt}"))
     return out

@@ -178,10 +178,13 @@ def test_cli_segment_and_analyze_an_image(tmp_path, capsys):
     model = mg.ValveModel.load(res)
     assert set(model.leaflets) == {"anterior", "posterior"}
     assert 1.2 < model.measurements()["Mean thickness"] < 2.5  # voxel-thick echo leaflets
-    # FE node sets of a closed valve's leaflets: ANNULUS on the annulus label
-    from MitralGeomLib.export import export_model
-
-    inp = export_model(model, tmp_path / "fe", "abaqus")[0].read_text().splitlines()
+    # FE shells of a closed valve's leaflets: the sides cross at the edges of the leaflets'
+    # domains, which the export refuses unless given a floor
+    assert main(["export", str(res), "--format", "abaqus", "--out", str(tmp_path / "fe")]) == 2
+    assert "thickness <= 0" in capsys.readouterr().err and not (tmp_path / "fe").exists()
+    assert main(["export", str(res), "--format", "abaqus", "--out", str(tmp_path / "fe"), "--min-thickness", "0.1"]) == 0
+    inp = (tmp_path / "fe" / "medial_shells.inp").read_text().splitlines()
+    # the node sets: ANNULUS on the annulus label
     image = imaging.read_image(lm)
     ring_idx = np.argwhere(sitk.GetArrayFromImage(image) == 1)[:, ::-1]
     ring = cKDTree([image.TransformIndexToPhysicalPoint(tuple(int(v) for v in i)) for i in ring_idx])

@@ -202,6 +202,26 @@ def test_exports_parse_back(clean_model, tmp_path):
     assert solid.is_closed() and solid.euler_characteristic() == 0
 
 
+def test_fe_export_refuses_shells_with_no_thickness_unless_given_a_floor(tmp_path):
+    from MitralGeomLib.export import write_abaqus, write_febio
+
+    med = mg.make_phantom(n_omega=40, n_s=8).truth.surface("medial")
+    med.point_data["thickness"] = np.linspace(-0.5, 1.5, med.n_points)  # a quarter <= 0
+    with pytest.raises(mg.InputError, match=r"thickness <= 0 \(down to -0.50 mm\).*floor"):
+        write_abaqus(med, tmp_path / "a.inp")
+    assert not (tmp_path / "a.inp").exists()
+    inp = write_abaqus(med, tmp_path / "a.inp", min_thickness_mm=0.2).read_text().splitlines()
+    at = inp.index("*NODAL THICKNESS") + 1
+    thick = np.array([float(l.split(",")[1]) for l in inp[at:at + med.n_points]])
+    t = med.point_data["thickness"]
+    assert np.allclose(thick, np.maximum(t, 0.2), rtol=1e-8) and f"** {int((t < 0.2).sum())} node(s)" in inp[2]
+    feb = ET.parse(write_febio(med, tmp_path / "a.feb", min_thickness_mm=0.2)).getroot()
+    shells = np.array([[float(v) for v in e.text.split(",")] for e in feb.findall("./MeshData/ElementData/e")])
+    assert shells.min() == 0.2
+    with pytest.raises(mg.InputError, match="must be positive"):
+        write_febio(med, tmp_path / "b.feb", min_thickness_mm=0.0)
+
+
 @pytest.mark.parametrize("stage", ["fit", "partition", "fields", "medial", "measurements"])
 def test_failure_at_any_stage_leaves_output_as_it_was(tmp_path, monkeypatch, capsys, stage):
     ph = mg.make_phantom(n_omega=60, n_s=12)
