@@ -54,7 +54,7 @@ def _rim_node_sets(medial: Mesh, rims=None):
     if eta is None:
         raise InputError("the medial mesh has no 'eta' point data and no rim curves were given; "
                          "export the medial surface of a model.")
-    if len(loops) == 2 and len(medial.split_components()) == 1:
+    if len(loops) == 2 and medial.face_components().max() == 0:  # one piece: a whole valve
         ann, free = sorted(loops, key=lambda l: eta[l].mean(), reverse=True)
         return np.sort(ann), np.sort(free)
     ann, free = [], []

@@ -7,8 +7,8 @@ its own: "Annulus circumference (3D)", "A-P distance", "AL-PM distance", "Annulu
 Two definitions differ: SlicerHeart takes A-P and AL-PM between annulus points it places
 (or the user moves), here between the points where the ring crosses the valve frame's y and
 x axis lines through its centroid (`annulus_landmarks`); and its 3-D annulus area is a
-thin-plate "soap bubble", here a minimal surface. Metrics it does not have (free edge, AHCWR, leaflet length, thickness)
-keep descriptive names.
+thin-plate "soap bubble", here a minimal surface. Metrics it does not have (free edge,
+AHCWR, leaflet length, thickness) keep descriptive names.
 """
 
 from __future__ import annotations
@@ -18,6 +18,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import InputError
+
+#: Leaflet area metric, by part: "all", "anterior", "posterior" (or a leaflet's name).
+LEAFLET_AREA = "Leaflet area (atrial) - {} (3D)"
 
 #: Metric name -> unit, in report order.
 UNITS = {
@@ -29,9 +32,7 @@ UNITS = {
     "Annulus height": "mm",
     "AHCWR": "%",
     "Free edge length": "mm",
-    "Leaflet area (atrial) - all (3D)": "mm*mm",
-    "Leaflet area (atrial) - anterior (3D)": "mm*mm",
-    "Leaflet area (atrial) - posterior (3D)": "mm*mm",
+    **{LEAFLET_AREA.format(part): "mm*mm" for part in ("all", "anterior", "posterior")},
     "Mean leaflet length": "mm",
     "Mean thickness": "mm",
     "Thickness SD": "mm",
@@ -272,9 +273,9 @@ def partition_measurements(part) -> dict:
     out["Free edge length"] = polyline_length(part.free_edge, closed=closed)
     atrial = part.atrial[0]
     areas = atrial.face_areas()
-    out["Leaflet area (atrial) - all (3D)"] = float(areas.sum())
+    out[LEAFLET_AREA.format("all")] = float(areas.sum())
     if part.frame is not None and part.kind != "leaflet":
         y = part.frame.to_local(atrial.face_centroids())[:, 1]
-        out["Leaflet area (atrial) - anterior (3D)"] = float(areas[y > 0].sum())
-        out["Leaflet area (atrial) - posterior (3D)"] = float(areas[y <= 0].sum())
+        out[LEAFLET_AREA.format("anterior")] = float(areas[y > 0].sum())
+        out[LEAFLET_AREA.format("posterior")] = float(areas[y <= 0].sum())
     return out

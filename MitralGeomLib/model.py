@@ -20,8 +20,8 @@ import numpy as np
 
 from ._version import __version__
 from .errors import InputError, MitralGeomError, StageError
-from .measures import (UNITS, annulus_landmarks, join_arcs, partition_measurements, ring_measurements,
-                       ring_valve_frame)
+from .measures import (LEAFLET_AREA, UNITS, annulus_landmarks, join_arcs, partition_measurements,
+                       ring_measurements, ring_valve_frame)
 from .mesh import Mesh, join_meshes
 from .partition import Partition, partition
 from .reconstruct import band_solid, counts_for_edge, side_surface
@@ -226,8 +226,8 @@ class ValveModel:
         ring = join_arcs([l.annulus_curve for l in leaves])
         if ring is None:
             return None
-        area = "Leaflet area (atrial) - all (3D)"
-        anterior = self.leaflets.get("anterior") or max(leaves, key=lambda l: l.measurements.get(area, 0.0))
+        anterior = self.leaflets.get("anterior") or \
+            max(leaves, key=lambda l: l.measurements.get(LEAFLET_AREA.format("all"), 0.0))
         frame = ring_valve_frame(ring, below=np.vstack([l.free_edge_curve for l in leaves]),
                                  anterior=anterior.annulus_curve)
         return ring, frame
@@ -253,13 +253,12 @@ class ValveModel:
                     out[f"{name} {k}"] = v
             # Leaflets given apart: the valve's areas are theirs (SlicerHeart's anterior /
             # posterior leaflet areas when the leaflets carry those names).
-            area = "Leaflet area (atrial) - {} (3D)"
-            whole = {n: l.measurements.get(area.format("all")) for n, l in self.leaflets.items()}
+            whole = {n: l.measurements.get(LEAFLET_AREA.format("all")) for n, l in self.leaflets.items()}
             if all(v is not None for v in whole.values()):
-                out[area.format("all")] = float(sum(whole.values()))
+                out[LEAFLET_AREA.format("all")] = float(sum(whole.values()))
                 for name in ("anterior", "posterior"):
                     if name in whole:
-                        out[area.format(name)] = whole[name]
+                        out[LEAFLET_AREA.format(name)] = whole[name]
         surf = self.surfaces()
         t = surf["medial"].point_data["thickness"]
         a = surf["medial"].vertex_areas()

@@ -6,9 +6,10 @@ are converted on the way in (RAS -> LPS) and out (LPS -> RAS).
 
 Results of one analysed valve go into one subject-hierarchy folder: model nodes (the
 superquadric band, atrial, ventricular and medial surfaces with their point scalars),
-closed-curve markups for the annulus and the free edge, a Metric/Value/Unit measurement
-table, a superquadric parameter table and a power-spectrum plot. Running again with the same
-folder name updates those nodes in place.
+closed-curve markups for the annulus and the free edge, a point list of the annulus
+landmarks (A, P, AL, PM), a Metric/Value/Unit measurement table, a superquadric parameter
+table and a power-spectrum plot. Running again with the same folder name updates those
+nodes in place.
 """
 
 from __future__ import annotations

@@ -299,9 +299,10 @@ def partition(mesh: Mesh, sq: Superquadric, *, rim_cos: float = 0.35, anterior_p
         fre = _orient_and_start(rim_loops[1 - ann_i], vertex_omega, True)
     elif closed and n_pieces == 1 and genus == 0 and coverage < 0.9 and len(rim_loops) == 1:
         kind = "leaflet"
-        ann, fre = _split_leaflet_rim(rim_loops[0], _axis_distance(sq, mesh.points), vertex_omega,
-                                      mesh.points, other_leaflets)
-        coaptation = _split_at_coaptation(rim_loops[0], mesh.points, other_leaflets, vertex_omega)
+        loop = rim_loops[0]
+        to_others = _rim_distance(mesh.points, loop, other_leaflets)
+        ann, fre = _split_leaflet_rim(loop, vertex_omega, _outwards(sq, mesh.points, loop, to_others))
+        coaptation = _split_at_coaptation(loop, mesh.points, to_others, vertex_omega)
         if coaptation is not None:
             domain_rims, (ann, fre) = (ann, fre), coaptation[:2]
             report["coaptation_contact_mm"] = coaptation[2]
@@ -444,9 +445,13 @@ def smooth_curve(curve: np.ndarray, closed: bool, harmonics: int = 48, n: int | 
     return out
 
 
-def _axis_distance(sq: Superquadric, pts: np.ndarray) -> np.ndarray:
-    """Distance from the superquadric's axis, scaled by its cross-section (a1, a2)."""
-    local = sq.to_local(pts)
+def _outwards(sq: Superquadric, points, loop, to_others=None) -> np.ndarray:
+    """Per loop vertex, how far out towards the annulus it is: the distance to the other
+    leaflets when known, else the distance from the superquadric's axis scaled by its
+    cross-section (a1, a2)."""
+    if to_others is not None:
+        return to_others
+    local = sq.to_local(points[loop])
     return np.hypot(local[:, 0] / sq.a1, local[:, 1] / sq.a2)
 
 
@@ -478,60 +483,59 @@ def _folded_fraction(mesh: Mesh, labels: np.ndarray, eta, omega, sample, face_ar
     return folded_area / total if total else 0.0
 
 
-def _split_leaflet_rim(loop, vertex_radius, vertex_omega, points=None, neighbours=None,
-                       commissure_margin: float = 0.08):
-    """Cut one leaflet's rim loop at its two omega extremes (the commissural edges)."""
+def _rim_distance(points, loop, others):
+    """Distance (mm) from each vertex of a rim loop to the nearest of ``others`` (the
+    valve's other leaflets), or None without them."""
+    if others is None or len(others) == 0:
+        return None
+    from scipy.spatial import cKDTree
+
+    return cKDTree(others).query(points[loop])[0]
+
+
+def _split_leaflet_rim(loop, vertex_omega, outwards, commissure_margin: float = 0.08):
+    """Cut one leaflet's rim loop at its two omega extremes (the commissural edges).
+
+    ``outwards`` scores each loop vertex: the arc with the larger mean is the annulus — the
+    distance to the other leaflets (a closed valve's leaflets meet at their free edges) or,
+    for a leaflet alone, the distance from the valve axis (the annulus is the outer arc).
+    """
     w = np.unwrap(vertex_omega[loop])
     i0, i1 = int(np.argmin(w)), int(np.argmax(w))
     n = len(loop)
-    arc1 = loop[np.arange(i0, i0 + ((i1 - i0) % n) + 1) % n]
-    arc2 = loop[np.arange(i1, i1 + ((i0 - i1) % n) + 1) % n]
-    # The free edge is the arc nearer the other leaflets (a closed valve's leaflets meet at
-    # their free edges); alone, the annulus is the outer arc, farther from the valve axis.
-    if neighbours is not None and len(neighbours):
-        from scipy.spatial import cKDTree
-
-        tree = cKDTree(neighbours)
-        annulus_first = tree.query(points[arc1])[0].mean() >= tree.query(points[arc2])[0].mean()
-    else:
-        annulus_first = vertex_radius[arc1].mean() >= vertex_radius[arc2].mean()
-    if annulus_first:
-        ann, fre = arc1, arc2
-    else:
-        ann, fre = arc2, arc1
+    arc1 = np.arange(i0, i0 + ((i1 - i0) % n) + 1) % n  # positions along the loop
+    arc2 = np.arange(i1, i1 + ((i0 - i1) % n) + 1) % n
+    ann, fre = (arc1, arc2) if outwards[arc1].mean() >= outwards[arc2].mean() else (arc2, arc1)
     # Leave out the commissural edges: the parts of each arc within a few percent of the
     # leaflet's omega extremes, where the rim runs from the annulus down to the free edge.
     lo, hi = w.min(), w.max()
     margin = commissure_margin * (hi - lo)
-    w_of = dict(zip(loop.tolist(), w.tolist()))
 
     def trim(arc):
-        wa = np.array([w_of[v] for v in arc.tolist()])
-        keep = (wa > lo + margin) & (wa < hi - margin)
-        return arc[keep] if keep.sum() >= 2 else arc
+        keep = (w[arc] > lo + margin) & (w[arc] < hi - margin)
+        return loop[arc[keep] if keep.sum() >= 2 else arc]
 
     return (_orient_and_start(trim(ann), vertex_omega, False),
             _orient_and_start(trim(fre), vertex_omega, False))
 
 
-def _split_at_coaptation(loop, points, neighbours, vertex_omega, min_fraction: float = 0.15):
+def _split_at_coaptation(loop, points, distance, vertex_omega, min_fraction: float = 0.15):
     """Cut one leaflet's rim loop where it leaves the other leaflets: the free edge is the
     longest stretch of the loop in contact with them (a closed valve's coaptation), the
     annulus the rest.
 
-    Contact is told from no contact by Otsu's threshold on the loop's distances to the other
-    leaflets (a closed valve's free edge lies on them, its annulus a leaflet length away).
+    Contact is told from no contact by Otsu's threshold on the loop's ``distance`` to the
+    other leaflets (`_rim_distance`; a closed valve's free edge lies on them, its annulus a
+    leaflet length away).
     Returns (annulus, free_edge, threshold_mm), each arc ordered by increasing omega, or
     None when there is no such contact (an open valve's leaflets meet only at the
     commissures), so the caller keeps the omega-extreme cut.
     """
-    if neighbours is None or len(neighbours) == 0 or len(loop) < 8:
+    if distance is None or len(loop) < 8:
         return None
-    from scipy.spatial import cKDTree
     from skimage.filters import threshold_otsu
 
     rim = points[loop]
-    distance = cKDTree(neighbours).query(rim)[0]
     threshold = float(threshold_otsu(distance))
     touching = distance < threshold
     if touching.all() or not touching.any():
@@ -618,17 +622,16 @@ def _refusal(closed, genus, coverage, rim_loops, loops, folded, n_pieces) -> str
 
 def _single_sheet(mesh, sq, vertex_eta, vertex_omega, valid, loops, report, anterior_point,
                   other_leaflets=None):
-    mapped = loops
-    if len(mapped) >= 2:
-        eta_mean = [vertex_eta[l].mean() for l in mapped]
+    if len(loops) >= 2:
+        eta_mean = [vertex_eta[l].mean() for l in loops]
         order = np.argsort(eta_mean)[::-1]
-        ann = _orient_and_start(mapped[order[0]], vertex_omega, True)
-        fre = _orient_and_start(mapped[order[-1]], vertex_omega, True)
+        ann = _orient_and_start(loops[order[0]], vertex_omega, True)
+        fre = _orient_and_start(loops[order[-1]], vertex_omega, True)
         kind = "single-sheet"
         report["rims_closed"] = True
-    elif len(mapped) == 1 and report["omega_coverage"] < 0.9:
-        ann, fre = _split_leaflet_rim(mapped[0], _axis_distance(sq, mesh.points), vertex_omega,
-                                      mesh.points, other_leaflets)
+    elif len(loops) == 1 and report["omega_coverage"] < 0.9:
+        to_others = _rim_distance(mesh.points, loops[0], other_leaflets)
+        ann, fre = _split_leaflet_rim(loops[0], vertex_omega, _outwards(sq, mesh.points, loops[0], to_others))
         kind = "single-sheet"
     else:
         raise MeshError("a single-sheet surface needs an annulus and a free-edge boundary, but "
