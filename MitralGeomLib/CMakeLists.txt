@@ -9,10 +9,13 @@ set(MODULE_PYTHON_SCRIPTS
   __init__.py
   __main__.py
   _version.py
+  chart.py
   cli.py
+  closest.py
   errors.py
   export.py
   imaging.py
+  leaflets.py
   measures.py
   model.py
   mrml.py
@@ -22,6 +25,7 @@ set(MODULE_PYTHON_SCRIPTS
   population.py
   reconstruct.py
   report.py
+  sheet.py
   spectral.py
   superquadric.py
   )

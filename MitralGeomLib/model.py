@@ -20,7 +20,9 @@ import numpy as np
 
 from ._version import __version__
 from .errors import InputError, MitralGeomError, StageError
-from .measures import (LEAFLET_AREA, UNITS, annulus_landmarks, join_arcs, partition_measurements,
+from .leaflets import KIND as CHART_KIND
+from .leaflets import ChartLeaflet, analyze_leaflets
+from .measures import (LEAFLET_AREA, UNITS, annulus_landmarks, join_arcs, partition_measurements, polyline_length,
                        ring_measurements, ring_valve_frame)
 from .mesh import Mesh, join_meshes
 from .partition import Partition, partition
@@ -45,8 +47,13 @@ class Settings:
     subsample fit; the deviation fields absorb what is left, so a few are enough).
     Partition: rim_cos (uncertain-triangle threshold), rim_band_mm (samples this close to a
     rim are left out of the fields).
-    Fields: K, L (mode orders in u = 2 eta and omega), lam (LASSO weight in mm), tol,
-    max_iter, debias; boundary_harmonics (Fourier terms of the rims in omega).
+    Fields: K, L (mode orders in u = 2 eta and omega; None: 16 and 32 over the
+    superquadric, and what the samples support over a leaflet chart), lam (LASSO weight
+    in mm), tol, max_iter, debias; boundary_harmonics (Fourier terms of the rims in omega).
+    leaflet_model: for leaflets given apart, "superquadric" (all over the shared
+    superquadric) or "chart" (each over a chart of its own, with a self-check in
+    `ValveModel.quality`; in development: right on phantoms, not yet on real echo data,
+    where its self-check says so).
     Surfaces: n_s x n_omega grid, or edge_mm (target edge length) when given.
     single_sheet_thickness_mm: thickness given to a single-sheet (mid-surface) input.
     """
@@ -61,8 +68,8 @@ class Settings:
     polish_evaluations: int = 4
     rim_cos: float = 0.35
     rim_band_mm: float = 1.0
-    K: int = SpectralSettings.K
-    L: int = SpectralSettings.L
+    K: int | None = None
+    L: int | None = None
     lam: float = SpectralSettings.lam
     tol: float = SpectralSettings.tol
     max_iter: int = SpectralSettings.max_iter
@@ -72,10 +79,18 @@ class Settings:
     n_omega: int = 240
     edge_mm: float | None = None
     single_sheet_thickness_mm: float | None = None
+    leaflet_model: str = "superquadric"
     seed: int = 0
 
+    def orders(self) -> tuple[int, int]:
+        """(K, L) of the superquadric route: the given ones, else 16 and 32."""
+        return (SpectralSettings.K if self.K is None else self.K, SpectralSettings.L if self.L is None else self.L)
+
     def spectral(self) -> SpectralSettings:
-        return SpectralSettings(self.K, self.L, self.lam, self.tol, self.max_iter, self.debias)
+        return self.spectral_settings(*self.orders())
+
+    def spectral_settings(self, K: int, L: int) -> SpectralSettings:
+        return SpectralSettings(K, L, self.lam, self.tol, self.max_iter, self.debias)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -135,6 +150,25 @@ class ValveModel:
         self.leaflets = leaflets
         self.stage_reports = stage_reports or {}
 
+    @property
+    def quality(self) -> dict:
+        """Self-check per leaflet (mm): reconstructed sides -> input distance mean / p95 /
+        max, folded fraction, thickness against rays cast through the input (leaflets
+        modelled over their own charts; empty for the superquadric route)."""
+        return {n: dict(l.quality) for n, l in self.leaflets.items() if getattr(l, "quality", None)}
+
+    @property
+    def warnings(self) -> list:
+        """Sentences, one per self-check out of bounds (`leaflets.QUALITY_BOUNDS`)."""
+        from .leaflets import quality_warnings
+
+        out = [w for n, q in self.quality.items() for w in quality_warnings(n, q)]
+        charts = [l for l in self.leaflets.values() if isinstance(l, ChartLeaflet)]
+        if len(charts) >= 2 and self.annulus_ring() is None:
+            out.append("the leaflets' annulus arcs do not join into one ring (a commissure gap is over a quarter "
+                       "of the ring): no annulus measurements. Are all leaflets of the valve given?")
+        return out
+
     # --- the first (or only) leaflet stands for the valve in the single-mesh API
     @property
     def _main(self) -> LeafletModel:
@@ -163,7 +197,17 @@ class ValveModel:
             return counts_for_edge(self.superquadric, leaf.annulus, leaf.free_edge, leaf.omega_range, s.edge_mm)
         return s.n_s, s.n_omega
 
+    def _chart_grid(self, leaf) -> tuple[int, int]:
+        s = self.settings
+        if s.edge_mm:
+            length = leaf.leaflet_length()
+            width = 0.5 * (polyline_length(leaf.annulus_curve, False) + polyline_length(leaf.free_edge_curve, False))
+            return max(4, int(np.ceil(length / s.edge_mm)) + 1), max(4, int(np.ceil(width / s.edge_mm)) + 1)
+        return s.n_s, max(8, s.n_omega // 2)
+
     def leaflet_surfaces(self, leaf: LeafletModel, level=None) -> dict:
+        if isinstance(leaf, ChartLeaflet):
+            return leaf.surfaces(level, *self._chart_grid(leaf))
         sq = self.superquadric
         n_s, n_omega = self._grid(leaf)
         fa, fv = _level(leaf.atrial, level), _level(leaf.ventricular, level)
@@ -200,6 +244,9 @@ class ValveModel:
         """Both sides stitched with rim caps into one closed solid (leaflets joined)."""
         parts = []
         for leaf in self.leaflets.values():
+            if isinstance(leaf, ChartLeaflet):
+                parts.append(leaf.solid(level, *self._chart_grid(leaf)))
+                continue
             n_s, n_omega = self._grid(leaf)
             fa, fv = _level(leaf.atrial, level), _level(leaf.ventricular, level)
             parts.append(band_solid(self.superquadric, fa.evaluate, fv.evaluate, leaf.annulus, leaf.free_edge,
@@ -223,6 +270,10 @@ class ValveModel:
                 return None
             part = leaf.partition
             return leaf.annulus_curve, part.frame.rotation if part is not None and part.frame else None
+        charts = [l for l in leaves if isinstance(l, ChartLeaflet)]
+        if charts:
+            ring = join_arcs([l.annulus_curve for l in leaves], max_gap_fraction=0.25)
+            return None if ring is None else (ring, charts[0].axes.rotation)
         ring = join_arcs([l.annulus_curve for l in leaves])
         if ring is None:
             return None
@@ -266,7 +317,9 @@ class ValveModel:
         out["Thickness SD"] = float(np.sqrt(np.average((t - out["Mean thickness"]) ** 2, weights=a)))
         out["Min thickness"] = float(t.min())
         out["Max thickness"] = float(t.max())
-        out["Mean leaflet length"] = float(np.mean([_leaflet_length(self.superquadric, leaf) for leaf in self.leaflets.values()]))
+        lengths = [leaf.leaflet_length() if isinstance(leaf, ChartLeaflet) else _leaflet_length(self.superquadric, leaf)
+                   for leaf in self.leaflets.values()]
+        out["Mean leaflet length"] = float(np.mean(lengths))
         return out
 
     @staticmethod
@@ -282,7 +335,7 @@ class ValveModel:
             "superquadric": self.superquadric.parameters(),
             "fit_report": self.fit_report.as_dict(),
             "stage_reports": _jsonable(self.stage_reports),
-            "leaflets": {n: {"kind": l.kind, "omega_range": list(l.omega_range),
+            "leaflets": {n: l.document() if isinstance(l, ChartLeaflet) else {"kind": l.kind, "omega_range": list(l.omega_range),
                              "annulus": l.annulus.to_dict(), "free_edge": l.free_edge.to_dict(),
                              "measurements": l.measurements,
                              "attributes": sorted(l.attributes),
@@ -312,6 +365,9 @@ class ValveModel:
             (tmp / "model.json").write_text(json.dumps(doc, indent=2))
             arrays = {}
             for n, l in self.leaflets.items():
+                if isinstance(l, ChartLeaflet):
+                    arrays.update(l.arrays(n))
+                    continue
                 arrays[f"{n}/atrial"] = l.atrial.coefficients
                 arrays[f"{n}/ventricular"] = l.ventricular.coefficients
                 arrays[f"{n}/annulus_curve"] = l.annulus_curve
@@ -350,6 +406,9 @@ class ValveModel:
         leaflets = {}
         with np.load(directory / "fields.npz") as z:
             for n, l in doc["leaflets"].items():
+                if l["kind"] == CHART_KIND:
+                    leaflets[n] = ChartLeaflet.from_saved(n, l, z, n)
+                    continue
                 attrs = {a: SpectralField(z[f"{n}/attribute/{a}"]) for a in l["attributes"]}
                 leaflets[n] = LeafletModel(
                     n, l["kind"], SpectralField(z[f"{n}/atrial"]), SpectralField(z[f"{n}/ventricular"]),
@@ -463,6 +522,22 @@ def analyze(mesh, settings: Settings | None = None, progress=None, point_data_at
     except MitralGeomError as exc:
         raise type(exc)(f"superquadric fit: {exc}") from exc
 
+    if len(meshes) > 1 and s.leaflet_model == "chart":
+        report(0.3, "leaflet charts")
+        _inject_failure_hook("partition")
+        leaflets, valve = analyze_leaflets(meshes, s, lambda f, msg="": report(0.3 + 0.6 * f, msg), stage_reports)
+        stage_reports["valve"] = {"rim_tolerance_mm": valve["rim_tolerance_mm"], "anterior": valve["anterior"],
+                                  "ring_joined": valve["ring"] is not None}
+        for leaf in leaflets.values():
+            surf = leaf.surfaces(None, 40, 80)
+            leaf.measurements = {LEAFLET_AREA.format("all"): surf["atrial"].area(),
+                                 "Free edge length": polyline_length(leaf.free_edge_curve, closed=False),
+                                 "Leaflet length (middle)": leaf.leaflet_length(0.5)}
+        report(1.0, "done")
+        return ValveModel(s, sq, fit_rep, leaflets, stage_reports)
+    if s.leaflet_model not in ("chart", "superquadric"):
+        raise InputError(f"leaflet_model must be 'chart' or 'superquadric', got {s.leaflet_model!r}.")
+
     # ---- partition
     report(0.3, "partitioning atrial / ventricular sides")
     _inject_failure_hook("partition")
@@ -497,7 +572,7 @@ def analyze(mesh, settings: Settings | None = None, progress=None, point_data_at
         if single:
             sheet = fields_["atrial"]
             half = 0.5 * (s.single_sheet_thickness_mm or 0.0)
-            offset = SpectralField.from_modes(s.K, s.L, {(0, 0): half})
+            offset = SpectralField.from_modes(*s.orders(), {(0, 0): half})
             fields_ = {"atrial": sheet - offset, "ventricular": sheet + offset}
             stage_reports[f"fields/{name}"] = {
                 "single_sheet": True,

@@ -391,6 +391,28 @@ def _tips_of(sq, curve, pts, tree, window_mm, max_points):
     t_w /= np.maximum(np.linalg.norm(t_w, axis=1, keepdims=True), 1e-12)
     t_u = np.cross(t_w, n)
     t_u[np.einsum("ij,ij->i", t_u, t_eta) < 0] *= -1.0  # u grows with eta
+    return fit_cap_tips(curve, n, t_u, pts, tree, window_mm, max_points)
+
+
+def fit_cap_tips(curve, normals, across, pts, tree, window_mm: float, max_points: int) -> np.ndarray:
+    """Move each curve point to the tip of the rounded cap around it (see `cap_tips`).
+
+    ``normals`` (K, 3) are the sheet's normal at each point and ``across`` (K, 3) the
+    in-sheet direction across the rim (its sign is found from the data); ``pts`` the cap
+    vertices and ``tree`` their KD-tree.
+    """
+    if len(curve) < 3:
+        return curve
+    if len(curve) > max_points:
+        keep = np.linspace(0, len(curve) - 1, max_points).round().astype(int)
+        curve, normals, across = curve[keep], normals[keep], across[keep]
+    n = normals
+    tangent = np.gradient(curve, axis=0)
+    t_w = tangent - np.einsum("ij,ij->i", tangent, n)[:, None] * n
+    t_w /= np.maximum(np.linalg.norm(t_w, axis=1, keepdims=True), 1e-12)
+    t_u = across - np.einsum("ij,ij->i", across, n)[:, None] * n - \
+        np.einsum("ij,ij->i", across, t_w)[:, None] * t_w
+    t_u /= np.maximum(np.linalg.norm(t_u, axis=1, keepdims=True), 1e-12)
     neighbourhoods = tree.query_ball_point(curve, window_mm)
     out = curve.copy()
     sigma_w = 0.5 * window_mm

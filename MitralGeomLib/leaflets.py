@@ -1,0 +1,573 @@
+"""Leaflets given apart (closed and partly open valves): each leaflet over a chart of its own.
+
+For each leaflet (a closed thin solid):
+
+1. its two sides and its rim loop from its own sheet normals (`sheet.leaflet_sides`), the
+   rim moved to the tip of the rounded edge around it;
+2. at valve level, the valve axis from the leaflets' sides: the atrial sides of all
+   leaflets together span the annulus, so their vector area (the integral of the normal)
+   lies along the valve axis, whatever the leaflets' folds;
+3. each rim loop split into the annulus arc and the free edge by anatomy: seen along the
+   axis, the annulus is the valve's outer boundary. Per direction about the axis the
+   outermost rim point of any leaflet is on the annulus; a leaflet's annulus arc is the
+   longest run of its rim lying on that envelope, its ends the commissures, and the atrium
+   is the side of the ring away from the free edges;
+4. a chart (s, t) of the atrial side (`chart.harmonic_chart`): s = 0 annulus, 1 free
+   edge, t commissure to commissure, one-to-one by construction;
+5. the mid-sheet and thickness sampled side to side: each atrial vertex and its closest
+   point on the ventricular side give a medial point (their midpoint) and the thickness
+   (their distance), fitted over the chart as `chart.ChartField`s of the medial
+   coordinates in the valve frame and of the thickness;
+6. a self-check (`quality`): reconstructed sides against the input, folded chart
+   triangles, thickness against rays cast through the input along the medial normal.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .chart import ChartField, chart_orders, fit_chart_field, folded_fraction, harmonic_chart
+from .closest import SurfaceLocator
+from .errors import InputError, MeshError
+from .measures import best_fit_plane, join_arcs, polyline_length
+from .mesh import Mesh
+from .partition import ATRIAL, VENTRICULAR, fit_cap_tips, smooth_curve
+from .sheet import LeafletSides, leaflet_sides
+from .superquadric import grid_faces
+
+log = logging.getLogger(__name__)
+
+KIND = "chart-leaflet"
+MEDIAL = ("x", "y", "z")
+
+#: Self-check bounds: above them `ValveModel.warnings` says so and the CLI exits 3.
+QUALITY_BOUNDS = {"reconstruction_mean_mm": 0.5, "reconstruction_p95_mm": 1.5, "folded_fraction": 0.01,
+                  "thickness_check_relative": 0.15}
+
+
+@dataclass
+class ValveAxes:
+    """Valve frame of leaflets given apart: origin on the ring, columns x, y, z (z atrial)."""
+
+    origin: np.ndarray
+    rotation: np.ndarray
+
+    def to_local(self, points):
+        return (np.asarray(points, float) - self.origin) @ self.rotation
+
+    def to_input(self, local):
+        return np.asarray(local, float) @ self.rotation.T + self.origin
+
+
+@dataclass
+class ChartLeaflet:
+    """One leaflet modelled over its own chart (see the module docstring).
+
+    medial : {"x", "y", "z"} ChartFields of the mid-sheet in valve-frame coordinates (mm)
+    thickness : ChartField (mm)
+    axes : ValveAxes of the valve
+    normal_sign : +1 / -1, makes d(medial)/ds x d(medial)/dt point to the atrium
+    """
+
+    name: str
+    medial: dict
+    thickness: ChartField
+    axes: ValveAxes
+    normal_sign: float
+    annulus_curve: np.ndarray
+    free_edge_curve: np.ndarray
+    commissures: np.ndarray
+    kind: str = KIND
+    partition: LeafletSides | None = None
+    measurements: dict = field(default_factory=dict)
+    attributes: dict = field(default_factory=dict)
+    landmarks: dict = field(default_factory=dict)
+    quality: dict = field(default_factory=dict)
+    report: dict = field(default_factory=dict)
+
+    # ----------------------------------------------------------- evaluation
+    def _fields(self, level):
+        from .model import _level  # one level-of-detail rule for both routes
+
+        medial = {k: f.with_cosine(_level(f.cosine, level)) for k, f in self.medial.items()}
+        return medial, self.thickness.with_cosine(_level(self.thickness.cosine, level))
+
+    def mid_sheet(self, s, t, level=None, h: float = 1e-4):
+        """Medial points (input coordinates), unit normals towards the atrium, thickness."""
+        medial, thick = self._fields(level)
+        s, t = np.asarray(s, float).ravel(), np.asarray(t, float).ravel()
+
+        def at(ss, tt):
+            return np.stack([medial[k].evaluate(ss, tt) for k in MEDIAL], 1)
+
+        local = at(s, t)
+        # one-sided at the chart's edges: the fields are fitted inside the square
+        ds = at(np.clip(s + h, 0, 1), t) - at(np.clip(s - h, 0, 1), t)
+        dt = at(s, np.clip(t + h, 0, 1)) - at(s, np.clip(t - h, 0, 1))
+        n = np.cross(ds, dt) * self.normal_sign
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        R = self.axes.rotation
+        return self.axes.to_input(local), n @ R.T, thick.evaluate(s, t)
+
+    def surfaces(self, level=None, n_s: int = 40, n_t: int = 120) -> dict:
+        """{"atrial", "ventricular", "medial"} meshes on an n_s x n_t chart grid (input
+        coordinates); medial point data ``thickness`` (mm), ``s``, ``t``."""
+        s = np.linspace(0.0, 1.0, n_s)
+        t = np.linspace(0.0, 1.0, n_t)
+        S, T = np.meshgrid(s, t, indexing="ij")
+        m, n, thick = self.mid_sheet(S.ravel(), T.ravel(), level)
+        faces = grid_faces(n_s, n_t)
+        out = {}
+        for name, sign in (("atrial", 0.5), ("ventricular", -0.5), ("medial", 0.0)):
+            f = faces
+            pts = m + sign * thick[:, None] * n
+            mesh = Mesh(pts, f)
+            # outward: the atrial side along +n, the ventricular along -n, the medial with +n
+            probe = np.einsum("ij,ij->i", mesh.face_normals(), n[f[:, 0]])
+            if (probe.mean() < 0) != (sign < 0):
+                mesh = Mesh(pts, f[:, ::-1].copy())
+            mesh.point_data.update({"s": S.ravel(), "t": T.ravel()})
+            out[name] = mesh
+        out["medial"].point_data["thickness"] = thick
+        return out
+
+    def solid(self, level=None, n_s: int = 40, n_t: int = 120) -> Mesh:
+        """Both sides joined along the chart's edges into one closed solid."""
+        surf = self.surfaces(level, n_s, n_t)
+        a, v = surf["atrial"], surf["ventricular"]
+        n = a.n_points
+        idx = np.arange(n_s * n_t).reshape(n_s, n_t)
+        ring = np.concatenate([idx[0, :], idx[1:, -1], idx[-1, -2::-1], idx[-2:0:-1, 0]])
+        nxt = np.roll(ring, -1)
+        strip = np.concatenate([np.stack([ring, nxt, nxt + n], 1), np.stack([ring, nxt + n, ring + n], 1)])
+        faces = np.vstack([a.faces, v.faces + n, strip])
+        solid = Mesh(np.vstack([a.points, v.points]), faces)
+        if solid.signed_volume() < 0:
+            solid = Mesh(solid.points, np.vstack([a.faces, v.faces + n, strip[:, ::-1]]))
+        return solid
+
+    def leaflet_length(self, t=None, n_s: int = 80) -> float:
+        """Length (mm) along the mid-sheet from annulus (s = 0) to free edge (s = 1), at
+        chart position ``t`` (0.5: the leaflet's middle, A2 / P2 on a mitral valve) or
+        the mean over t in [0.1, 0.9]."""
+        ts = np.array([t]) if t is not None else np.linspace(0.1, 0.9, 17)
+        S, T = np.meshgrid(np.linspace(0, 1, n_s), ts, indexing="ij")
+        m, _, _ = self.mid_sheet(S.ravel(), T.ravel())
+        m = m.reshape(n_s, len(ts), 3)
+        return float(np.linalg.norm(np.diff(m, axis=0), axis=-1).sum(axis=0).mean())
+
+    # ------------------------------------------------------------- saving
+    def document(self) -> dict:
+        return {"kind": self.kind, "normal_sign": float(self.normal_sign),
+                "axes": {"origin": self.axes.origin.tolist(), "rotation": self.axes.rotation.tolist()},
+                "orders": {k: [f.cosine.K, f.cosine.L] for k, f in self.fields().items()},
+                "measurements": self.measurements, "quality": self.quality, "attributes": [],
+                "landmarks": {}}
+
+    def fields(self) -> dict:
+        return {**{f"medial_{k}": f for k, f in self.medial.items()}, "thickness": self.thickness}
+
+    def arrays(self, prefix: str) -> dict:
+        out = {f"{prefix}/{k}": f.coefficient_array() for k, f in self.fields().items()}
+        out[f"{prefix}/annulus_curve"] = self.annulus_curve
+        out[f"{prefix}/free_edge_curve"] = self.free_edge_curve
+        out[f"{prefix}/commissures"] = self.commissures
+        return out
+
+    @classmethod
+    def from_saved(cls, name: str, doc: dict, arrays, prefix: str) -> "ChartLeaflet":
+        fields_ = {k: ChartField.from_array(arrays[f"{prefix}/{k}"], *doc["orders"][k]) for k in doc["orders"]}
+        axes = ValveAxes(np.array(doc["axes"]["origin"]), np.array(doc["axes"]["rotation"]))
+        return cls(name, {k: fields_[f"medial_{k}"] for k in MEDIAL}, fields_["thickness"], axes,
+                   doc["normal_sign"], arrays[f"{prefix}/annulus_curve"], arrays[f"{prefix}/free_edge_curve"],
+                   arrays[f"{prefix}/commissures"], measurements=doc.get("measurements", {}),
+                   quality=doc.get("quality", {}))
+
+
+# ============================================================== valve level
+def _rim_curve(sides: LeafletSides) -> np.ndarray:
+    """The rim loop moved onto the tip of the leaflet's rounded edge, evenly resampled."""
+    mesh = sides.mesh
+    loop = smooth_curve(mesh.points[sides.rim], closed=True, harmonics=64)
+    vertex_normal = np.zeros((mesh.n_points, 3))
+    for k in range(3):
+        np.add.at(vertex_normal, mesh.faces[:, k], sides.sheet_normal)
+    tree_all = cKDTree(mesh.points)
+    normal = vertex_normal[tree_all.query(loop)[1]]
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+    dots = np.abs(np.einsum("ij,ij->i", mesh.face_normals(), sides.sheet_normal))
+    cap = np.unique(mesh.faces[dots < 0.8].ravel())
+    if len(cap) < 10:
+        return loop
+    # the rim runs along the leaflet's edge: "outwards" is away from the leaflet's body
+    centre = mesh.points.mean(axis=0)
+    tangent = np.gradient(loop, axis=0)
+    out_dir = np.cross(tangent, normal)
+    out_dir /= np.maximum(np.linalg.norm(out_dir, axis=1, keepdims=True), 1e-300)
+    body = tree_all.query_ball_point(loop, 3.0 * sides.thickness_mm)
+    for k, idx in enumerate(body):
+        inner = mesh.points[idx].mean(axis=0) if len(idx) else centre
+        if (loop[k] - inner) @ out_dir[k] < 0:
+            out_dir[k] *= -1
+    window = max(1.5 * sides.thickness_mm, 4.0 * float(np.mean(np.linalg.norm(np.diff(loop, axis=0), axis=1))))
+    tips = fit_cap_tips(loop, normal, out_dir, mesh.points[cap], cKDTree(mesh.points[cap]), window, len(loop))
+    return smooth_curve(tips, closed=True, harmonics=64)
+
+
+def smooth_arc(curve: np.ndarray, sigma_mm: float) -> np.ndarray:
+    """An open curve resampled evenly and Gaussian-smoothed along its arc length, its ends
+    kept (odd reflection about them), so that the jitter of a rim traced on mesh
+    triangles does not add to its length."""
+    from scipy.ndimage import gaussian_filter1d
+
+    curve = np.asarray(curve, float)
+    d = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(curve, axis=0), axis=1))]
+    if len(curve) < 5 or d[-1] <= 0:
+        return curve
+    step = min(0.25 * sigma_mm, d[-1] / 8)
+    n = max(8, int(np.ceil(d[-1] / step)) + 1)
+    u = np.linspace(0, d[-1], n)
+    even = np.stack([np.interp(u, d, curve[:, k]) for k in range(3)], 1)
+    pad = min(n - 1, int(np.ceil(4 * sigma_mm / step)))
+    head = 2 * even[0] - even[1:pad + 1][::-1]
+    tail = 2 * even[-1] - even[-pad - 1:-1][::-1]
+    smooth = gaussian_filter1d(np.vstack([head, even, tail]), sigma_mm / step, axis=0, mode="nearest")
+    return smooth[pad:pad + n]
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """(start, length) of the circular runs of True in ``mask``."""
+    n = len(mask)
+    if mask.all():
+        return [(0, n)]
+    if not mask.any():
+        return []
+    first = int(np.argmin(mask))  # a False: runs start after it
+    rolled = np.roll(mask, -first).astype(np.int8)
+    edges = np.diff(np.r_[0, rolled, 0])
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    return [((s + first) % n, e - s) for s, e in zip(starts, ends)]
+
+
+def _close_gaps(mask: np.ndarray, max_gap: int) -> np.ndarray:
+    """Fill circular runs of False no longer than ``max_gap`` (noise on the envelope)."""
+    out = mask.copy()
+    for start, length in _runs(~mask):
+        if length <= max_gap and length < len(mask):
+            out[(start + np.arange(length)) % len(mask)] = True
+    return out
+
+
+def split_rims(curves: dict, axis: np.ndarray, tolerance_mm: float, bins: int = 180, arc_sigma_mm: float = 0.75):
+    """Annulus arc / free edge of each leaflet's rim loop from the valve's outer envelope.
+
+    The envelope is taken about ``axis`` through the rim points' centre, then about the
+    normal and centroid of the ring it gives, until they settle. Returns ({name: (annulus
+    (K, 3) commissure to commissure, free edge (K, 3) from the same first commissure to the
+    second)}, centre, axis, joined ring or None).
+    """
+    pts = np.vstack(list(curves.values()))
+    centre = pts.mean(axis=0)
+    for _ in range(3):
+        e1 = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(axis, e1)
+
+        def cyl(p):
+            d = p - centre
+            return np.arctan2(d @ e2, d @ e1), np.hypot(d @ e1, d @ e2), d @ axis
+
+        phi, r, h = cyl(pts)
+        b = ((phi + np.pi) / (2 * np.pi) * bins).astype(int) % bins
+        R = np.full(bins, np.nan)
+        H = np.full(bins, np.nan)
+        order = np.lexsort((r, b))
+        last = np.r_[np.flatnonzero(np.diff(b[order])), len(order) - 1]
+        R[b[order][last]] = r[order][last]
+        H[b[order][last]] = h[order][last]
+        have = np.flatnonzero(np.isfinite(R))
+        grid = np.arange(bins)
+        R = np.interp(grid, have, R[have], period=bins)
+        H = np.interp(grid, have, H[have], period=bins)
+        arcs = {}
+        for name, c in curves.items():
+            ph, rr, hh = cyl(c)
+            bb = ((ph + np.pi) / (2 * np.pi) * bins).astype(int) % bins
+            on = np.hypot(R[bb] - rr, H[bb] - hh) <= tolerance_mm
+            on = _close_gaps(on, max(2, int(0.5 * len(c) / max(polyline_length(c), 1e-9))))
+            runs = _runs(on)
+            if not runs:
+                raise MeshError(f"no part of leaflet {name!r}'s rim lies on the valve's outer boundary: it does "
+                                "not reach the annulus. Are the leaflets of one valve, placed together?")
+            start, length = max(runs, key=lambda r_: r_[1])
+            n = len(c)
+            if length >= n - 2:
+                raise MeshError(f"leaflet {name!r}'s whole rim lies on the valve's outer boundary, so its annulus "
+                                "and free edge cannot be told apart (a leaflet alone, or leaflets far apart?).")
+            ann_idx = (start + np.arange(length)) % n
+            free_idx = (start + length + np.arange(n - length)) % n
+            arcs[name] = (smooth_arc(c[ann_idx], arc_sigma_mm),
+                          smooth_arc(c[np.r_[ann_idx[-1], free_idx, ann_idx[0]]][::-1], arc_sigma_mm))
+        # reorder the free edge from the annulus arc's first end to its last
+        for name, (ann, fre) in arcs.items():
+            if np.linalg.norm(fre[0] - ann[0]) > np.linalg.norm(fre[-1] - ann[0]):
+                arcs[name] = (ann, fre[::-1])
+        ring = join_arcs([a for a, _ in arcs.values()], max_gap_fraction=0.25)
+        plane_pts = ring if ring is not None else np.vstack([a for a, _ in arcs.values()])
+        new_centre, normal = best_fit_plane(plane_pts)
+        normal = normal if normal @ axis >= 0 else -normal
+        if np.linalg.norm(new_centre - centre) < 1e-3 and np.arccos(min(1.0, normal @ axis)) < 1e-3:
+            break
+        centre, axis = new_centre, normal
+    return arcs, centre, axis, ring
+
+
+def _valve_axis(sides: dict) -> np.ndarray:
+    """Unit valve axis (sign not yet known) from the leaflets' side vector areas, with each
+    leaflet's + side flipped so that they add up (the atrial sides all face the atrium)."""
+    vecs = [s.vector_area(ATRIAL) for s in sides.values()]
+    best, best_norm = None, -1.0
+    n = len(vecs)
+    for mask in range(2 ** (n - 1)):
+        total = sum(v * (-1.0 if (mask >> i) & 1 else 1.0) for i, v in enumerate(vecs))
+        if np.linalg.norm(total) > best_norm:
+            best, best_norm = total, float(np.linalg.norm(total))
+    if best_norm <= 0:
+        raise MeshError("the leaflets' sides have no common direction: they cannot be placed as one valve.")
+    return best / best_norm
+
+
+def analyze_leaflets(meshes: dict, settings, report=None, stage_reports: dict | None = None) -> tuple[dict, dict]:
+    """Model every leaflet of ``meshes`` over its own chart; returns (leaflets, valve info).
+
+    ``settings`` is the `model.Settings`; ``report(fraction, message)`` the progress.
+    """
+    report = report or (lambda fraction, message="": None)
+    stage_reports = stage_reports if stage_reports is not None else {}
+    if len(meshes) < 2:
+        raise InputError("leaflets given apart need at least two leaflets of one valve (one leaflet alone "
+                         "has no neighbours to place its annulus and commissures); give all leaflets, or "
+                         "analyse it with Settings(leaflet_model='superquadric').")
+    sides = {}
+    for name, m in meshes.items():
+        report(0.05, f"sides of {name}")
+        try:
+            sides[name] = leaflet_sides(m, rim_cos=settings.rim_cos)
+        except MeshError as exc:
+            raise MeshError(f"leaflet {name!r}: {exc}") from exc
+        stage_reports[f"sides/{name}"] = sides[name].report
+    report(0.15, "rims")
+    curves = {name: _rim_curve(s) for name, s in sides.items()}
+    axis = _valve_axis(sides)
+    if settings.atrial_direction is not None:
+        given = np.asarray(settings.atrial_direction, float)
+        axis = axis if axis @ given >= 0 else -axis
+    thickness = float(np.median([s.thickness_mm for s in sides.values()]))
+    size = float(np.linalg.norm(np.ptp(np.vstack([m.points for m in meshes.values()]), axis=0)))
+    tolerance = max(thickness, 0.01 * size)
+    arcs, centre, axis, ring = split_rims(curves, axis, tolerance)
+    if settings.atrial_direction is None:
+        # the atrium lies on the ring's side away from the free edges (they hang into the ventricle)
+        free_mean = np.mean(np.vstack([f for _, f in arcs.values()]), axis=0)
+        if (free_mean - centre) @ axis > 0:
+            axis = -axis
+    else:
+        axis = axis if axis @ np.asarray(settings.atrial_direction, float) >= 0 else -axis
+    # each leaflet's atrial side is the one facing along the axis
+    for name, s in sides.items():
+        if s.vector_area(ATRIAL) @ axis < 0:
+            s.flip()
+    # valve frame: z atrial, y towards the anterior leaflet, x = y cross z
+    anterior = "anterior" if "anterior" in meshes else max(sides, key=lambda n: sides[n].side(ATRIAL)[0].area())
+    ant_centre = arcs[anterior][0].mean(axis=0) - centre
+    y = ant_centre - (ant_centre @ axis) * axis
+    y /= np.linalg.norm(y)
+    axes = ValveAxes(centre, np.stack([np.cross(y, axis), y, axis], 1))
+    valve = {"axes": axes, "ring": ring, "rim_tolerance_mm": tolerance, "anterior": anterior}
+
+    leaflets = {}
+    for i, (name, s) in enumerate(sides.items()):
+        report(0.2 + 0.6 * i / len(sides), f"chart and fields of {name}")
+        leaflets[name] = _fit_leaflet(name, s, arcs[name], axes, settings, stage_reports)
+    return leaflets, valve
+
+
+def _chart_of_side(side: Mesh, annulus: np.ndarray, free: np.ndarray, reach_mm: float):
+    """(s, t) of every vertex of one side; its boundary goes onto the square's edges.
+
+    Every boundary vertex within ``reach_mm`` of the rim (the side's edge may touch itself
+    at a vertex, so it need not chain into one loop) takes the (s, t) of its nearest rim
+    point: s = 0 on the annulus arc, 1 on the free edge, t the arc's own arc-length
+    fraction from the first commissure. Along the smooth rim these values run monotonically,
+    so the boundary map goes round the square once and the harmonic chart is one-to-one
+    (boundary loops far from the rim are holes and stay free).
+    """
+    he = side.half_edges()
+    boundary = np.unique(he.directed[he.use_count() == 1].ravel())
+    if len(boundary) == 0:
+        raise MeshError("a leaflet side has no boundary: its two sides were not told apart.")
+
+    def arclen(c):
+        d = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(c, axis=0), axis=1))]
+        return d / max(d[-1], 1e-12)
+
+    rim = np.vstack([annulus, free])
+    rim_s = np.r_[np.zeros(len(annulus)), np.ones(len(free))]
+    rim_t = np.r_[arclen(annulus), arclen(free)]
+    dist, nearest = cKDTree(rim).query(side.points[boundary])
+    fixed = boundary[dist <= reach_mm]
+    nearest = nearest[dist <= reach_mm]
+    if len(fixed) < 8:
+        raise MeshError("a leaflet side's boundary does not follow its rim.")
+    uv = np.stack([rim_s[nearest], rim_t[nearest]], 1)
+    return harmonic_chart(side, fixed, uv), fixed
+
+
+def _gap_samples(s, t, predict, weight, grid: int = 48):
+    """Pseudo-samples where the chart has no samples (the band along the rim that is left
+    out, holes): the low-order part's value there, at a fraction of a sample's weight, so
+    the cosine modes are held where no data constrain them."""
+    g = (np.arange(grid) + 0.5) / grid
+    S, T = np.meshgrid(g, g, indexing="ij")
+    cells = np.stack([S.ravel(), T.ravel()], 1)
+    d, _ = cKDTree(np.stack([s, t], 1)).query(cells)
+    empty = d > 1.5 / grid
+    cs, ct = cells[empty, 0], cells[empty, 1]
+    return cs, ct, predict(cs, ct), np.full(len(cs), weight)
+
+
+def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings, stage_reports) -> ChartLeaflet:
+    annulus, free = arcs
+    atrial, _ = sides.side(ATRIAL)
+    ventricular, _ = sides.side(VENTRICULAR)
+    band = max(settings.rim_band_mm, 1.0 * sides.thickness_mm)
+    uv, _ = _chart_of_side(atrial, annulus, free, 2.0 * band)
+    areas = atrial.face_areas()
+    # the chart's own check, inside its edges (the fixed rim vertices may step back a
+    # little along the rim where it was traced across triangles)
+    inside = np.all((uv[atrial.faces] > 0.02) & (uv[atrial.faces] < 0.98), axis=(1, 2))
+    folded = folded_fraction(atrial.faces[inside], uv, areas[inside])
+    # medial samples: atrial vertices away from the rim, paired with the ventricular side
+    rim_all = np.vstack([annulus, free])
+    away = cKDTree(rim_all).query(atrial.points)[0] > band
+    idx = np.flatnonzero(away)
+    rng = np.random.default_rng(settings.seed)
+    max_samples = 40000
+    if len(idx) > max_samples:
+        idx = np.sort(rng.choice(idx, max_samples, replace=False))
+    if len(idx) < 64:
+        raise MeshError(f"leaflet {name!r} has only {len(idx)} vertices away from its rim; give a finer mesh.")
+    p = atrial.points[idx]
+    locator = SurfaceLocator(ventricular)
+    q = locator.query(p)
+    thick = q.distance
+    med = 0.5 * (p + q.points)
+    keep = thick < 4.0 * np.median(thick)  # a ventricular hole would pair across the leaflet
+    idx, p, med, thick = idx[keep], p[keep], med[keep], thick[keep]
+    weights = atrial.vertex_areas()[idx]
+    s_, t_ = uv[idx, 0], uv[idx, 1]
+    width = 0.5 * (polyline_length(annulus, closed=False) + polyline_length(free, closed=False))
+    area = float(areas.sum())
+    spacing = np.sqrt(area / max(atrial.n_points, 1))
+    K, L = settings.K, settings.L
+    if K is None or L is None:
+        k_auto, l_auto = chart_orders(len(idx), area / max(width, 1e-9), width, spacing)
+        K = min(k_auto, 16) if K is None else K
+        L = min(l_auto, 32) if L is None else L
+    local = axes.to_local(med)
+    spec = settings.spectral_settings(K, L)
+    medial = {k: fit_chart_field(s_, t_, local[:, j], weights, K, L, spec, _gap_samples)
+              for j, k in enumerate(MEDIAL)}
+    thickness = fit_chart_field(s_, t_, thick, weights, K, L, spec, _gap_samples)
+    leaf = ChartLeaflet(name, medial, thickness, axes, 1.0, annulus, free, np.stack([annulus[0], annulus[-1]]))
+    # orient the medial normal towards the atrial side
+    m, n, _ = leaf.mid_sheet(s_[:2000], t_[:2000])
+    if np.mean(np.einsum("ij,ij->i", p[:2000] - m, n)) < 0:
+        leaf.normal_sign = -1.0
+    leaf.partition = sides
+    leaf.report = {"orders": [int(K), int(L)], "samples": int(len(idx)), "chart_folded_fraction": folded,
+                   "rim_band_mm": band}
+    stage_reports[f"chart/{name}"] = leaf.report
+    leaf.quality = leaflet_quality(leaf, sides.mesh, folded, settings)
+    return leaf
+
+
+def _ray_thickness(mesh: Mesh, points, normals, reach):
+    """Thickness by rays: the distance between the first hits of the input surface along
+    +normal and -normal from each medial point (NaN where a ray misses)."""
+    from vtkmodules.vtkCommonCore import vtkPoints
+    from vtkmodules.vtkFiltersFlowPaths import vtkModifiedBSPTree
+
+    from .mesh import to_vtk
+
+    tree = vtkModifiedBSPTree()
+    tree.SetDataSet(to_vtk(mesh))
+    tree.BuildLocator()
+    out = np.full(len(points), np.nan)
+    hits = vtkPoints()
+    for k, (p, n, r) in enumerate(zip(points, normals, reach)):
+        ends = []
+        for sign in (1.0, -1.0):
+            hits.Reset()
+            tree.IntersectWithLine(p, p + sign * r * n, 1e-9, hits, None)
+            if hits.GetNumberOfPoints() == 0:
+                break
+            ends.append(np.array(hits.GetPoint(0)))
+        if len(ends) == 2:
+            out[k] = float(np.linalg.norm(ends[0] - ends[1]))
+    return out
+
+
+def leaflet_quality(leaf: ChartLeaflet, mesh: Mesh, folded: float, settings, n_check: int = 300) -> dict:
+    """Self-check of one leaflet's model against its input surface (mm)."""
+    surf = leaf.surfaces(None, 40, 80)
+    locator = SurfaceLocator(mesh)
+    inner = []
+    for side in ("atrial", "ventricular"):
+        sm = surf[side]
+        sel = (sm.point_data["s"] > 0.03) & (sm.point_data["s"] < 0.97) & \
+              (sm.point_data["t"] > 0.03) & (sm.point_data["t"] < 0.97)
+        inner.append(locator.query(sm.points[sel]).distance)
+    d = np.concatenate(inner)
+    rng = np.random.default_rng(0)
+    s = rng.uniform(0.1, 0.9, n_check)
+    t = rng.uniform(0.1, 0.9, n_check)
+    m, n, thick = leaf.mid_sheet(s, t)
+    ray = _ray_thickness(mesh, m, n, np.maximum(3.0 * np.abs(thick), 1.0))
+    ok = np.isfinite(ray)
+    diff = thick[ok] - ray[ok]
+    return {"reconstruction_mean_mm": float(d.mean()), "reconstruction_p95_mm": float(np.percentile(d, 95)),
+            "reconstruction_max_mm": float(d.max()), "folded_fraction": float(folded),
+            "thickness_check_median_mm": float(np.median(diff)) if ok.any() else float("nan"),
+            "thickness_check_p95_mm": float(np.percentile(np.abs(diff), 95)) if ok.any() else float("nan"),
+            "thickness_check_rays": int(ok.sum()), "thickness_median_mm": float(np.median(thick)),
+            "negative_thickness_fraction": float(np.mean(thick <= 0))}
+
+
+def quality_warnings(name: str, q: dict) -> list[str]:
+    """Sentences for every self-check of one leaflet that is out of bounds."""
+    out = []
+    b = QUALITY_BOUNDS
+    if q.get("reconstruction_mean_mm", 0) > b["reconstruction_mean_mm"]:
+        out.append(f"{name}: the reconstructed surfaces lie {q['reconstruction_mean_mm']:.2f} mm (mean) from the "
+                   f"input (bound {b['reconstruction_mean_mm']} mm): the model does not follow this leaflet.")
+    if q.get("reconstruction_p95_mm", 0) > b["reconstruction_p95_mm"]:
+        out.append(f"{name}: 5% of the reconstructed surface lies more than {q['reconstruction_p95_mm']:.2f} mm from "
+                   f"the input (bound {b['reconstruction_p95_mm']} mm).")
+    if q.get("folded_fraction", 0) > b["folded_fraction"]:
+        out.append(f"{name}: {q['folded_fraction']:.1%} of the leaflet folds over in its domain "
+                   f"(bound {b['folded_fraction']:.0%}): its parametrisation is not one-to-one.")
+    med = q.get("thickness_check_median_mm")
+    if med is not None and np.isfinite(med) and \
+            abs(med) > b["thickness_check_relative"] * max(q.get("thickness_median_mm", 0), 0.05):
+        out.append(f"{name}: the model's thickness differs by {med:+.2f} mm (median) from rays cast through the "
+                   f"input (bound {b['thickness_check_relative']:.0%} of {q['thickness_median_mm']:.2f} mm).")
+    if q.get("thickness_check_rays", 1) == 0:
+        out.append(f"{name}: no ray through the model's mid-sheet hit both sides of the input: thickness unchecked.")
+    if q.get("negative_thickness_fraction", 0) > 0:
+        out.append(f"{name}: {q['negative_thickness_fraction']:.1%} of the thickness field is <= 0.")
+    return out

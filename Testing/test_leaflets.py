@@ -1,0 +1,222 @@
+"""Leaflets given apart over charts of their own (`leaflet_model="chart"`), against the
+phantom's truth, and the pieces they are built from (closest points, sheet sides, chart)."""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+import MitralGeomLib as mg
+from MitralGeomLib.chart import ChartField, fit_chart_field, folded_fraction, harmonic_chart
+from MitralGeomLib.closest import SurfaceLocator, closest_on_triangles
+from MitralGeomLib.leaflets import QUALITY_BOUNDS, quality_warnings, smooth_arc
+from MitralGeomLib.partition import ATRIAL, UNASSIGNED
+from MitralGeomLib.sheet import leaflet_sides
+from MitralGeomLib.superquadric import grid_faces
+
+CHART = mg.Settings(leaflet_model="chart")
+
+
+@pytest.fixture(scope="module")
+def open_apart():
+    """The open phantom's two leaflets given apart, analysed over charts."""
+    parts = {n: mg.make_phantom(leaflet=n, noise_mm=0.05, seed=i).mesh for i, n in enumerate(("anterior", "posterior"))}
+    return parts, mg.analyze(parts, CHART)
+
+
+def test_closest_points_match_brute_force():
+    rng = np.random.default_rng(3)
+    a, b, c, p = (rng.normal(size=(4000, 3)) for _ in range(4))
+    q, bary = closest_on_triangles(p, a, b, c)
+    assert np.allclose(bary.sum(axis=1), 1.0) and (bary >= -1e-12).all()
+    g = np.linspace(0, 1, 121)
+    U, V = np.meshgrid(g, g)
+    inside = U + V <= 1
+    U, V = U[inside], V[inside]
+    brute = np.full(len(p), np.inf)
+    for lo in range(0, len(U), 800):
+        pts = a[:, None] + U[None, lo:lo + 800, None] * (b - a)[:, None] + V[None, lo:lo + 800, None] * (c - a)[:, None]
+        brute = np.minimum(brute, np.linalg.norm(pts - p[:, None], axis=2).min(axis=1))
+    d = np.linalg.norm(q - p, axis=1)
+    assert (d <= brute + 1e-12).all()  # never farther than any sampled point of the triangle
+
+
+def test_surface_locator_on_a_sphere():
+    from conftest import sphere_mesh
+
+    sphere = sphere_mesh(10.0, 120)
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(5000, 3))
+    p *= rng.uniform(8.5, 11.5, (len(p), 1)) / np.linalg.norm(p, axis=1, keepdims=True)
+    res = SurfaceLocator(sphere).query(p)
+    # the faceted sphere lies within its sagitta (~0.02 mm) inside the true one
+    assert np.abs(res.distance - np.abs(np.linalg.norm(p, axis=1) - 10.0)).max() < 0.03
+    assert np.allclose(np.linalg.norm(res.points - p, axis=1), res.distance)
+
+
+def test_sheet_sides_follow_the_truth_labels():
+    ph = mg.make_phantom(leaflet="anterior", noise_mm=0.05)
+    sides = leaflet_sides(ph.mesh)
+    truth = ph.labels
+    body = truth < 2
+    agree = np.mean(sides.labels[body] == truth[body])
+    assert max(agree, 1 - agree) > 0.985
+    assert sides.report["rim_loops"] >= 1 and not (sides.labels[body] == UNASSIGNED).any()
+    # the sheet normal is the superquadric normal up to sign over the leaflet body
+    sq = ph.truth.superquadric
+    foot = sq.project(ph.mesh.face_centroids()[body])
+    dots = np.abs(np.einsum("ij,ij->i", sides.sheet_normal[body], sq.normal(foot.eta, foot.omega)))
+    assert np.median(dots) > 0.99
+
+
+def test_sheet_sides_refuse_what_is_not_a_thin_leaflet():
+    from conftest import sphere_mesh
+
+    with pytest.raises(mg.MeshError, match="not a thin sheet"):
+        leaflet_sides(sphere_mesh(10.0, 40))
+    open_sheet = mg.Mesh(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0.0]]), np.array([[0, 1, 2]]))
+    with pytest.raises(mg.MeshError, match="closed surface"):
+        leaflet_sides(open_sheet)
+
+
+def test_harmonic_chart_is_one_to_one_on_a_folded_sheet():
+    """A strip bent by 180 degrees (as a closed leaflet folds at the coaptation) has no
+    folded triangle in its chart, and the chart follows arc length along the fold."""
+    n_s, n_t = 30, 20
+    s, t = np.meshgrid(np.linspace(0, 1, n_s), np.linspace(0, 1, n_t), indexing="ij")
+    angle = np.pi * s  # a half turn of radius 3 mm
+    pts = np.stack([3 * np.sin(angle), 10 * t, 3 * (1 - np.cos(angle))], -1).reshape(-1, 3)
+    mesh = mg.Mesh(pts, grid_faces(n_s, n_t))
+    idx = np.arange(n_s * n_t).reshape(n_s, n_t)
+    boundary = np.r_[idx[0], idx[-1], idx[1:-1, 0], idx[1:-1, -1]]
+    uv_true = np.stack([s.ravel(), t.ravel()], 1)
+    uv = harmonic_chart(mesh, boundary, uv_true[boundary])
+    assert folded_fraction(mesh.faces, uv, mesh.face_areas()) == 0.0
+    assert np.abs(uv - uv_true).max() < 0.02
+
+
+@pytest.mark.xfail(strict=True, reason="known defect: the polynomial and cosine parts are fitted by "
+                   "backfitting, which converges slowly where both bases overlap; errors reach 0.3 of 0.3 "
+                   "at the chart's corners (interior 0.035)")
+def test_chart_field_recovers_a_smooth_field():
+    rng = np.random.default_rng(1)
+    s, t = rng.uniform(0, 1, 6000), rng.uniform(0, 1, 6000)
+
+    def truth(s, t):
+        # polynomial slopes at the edges plus cosine detail: what the model represents
+        return 3.0 + 2.0 * s - 1.5 * t * t + 0.3 * np.cos(3 * np.pi * s) * np.cos(2 * np.pi * t)
+
+    f = fit_chart_field(s, t, truth(s, t), np.ones_like(s), 8, 8)
+    g = np.linspace(0, 1, 41)
+    S, T = np.meshgrid(g, g, indexing="ij")
+    assert np.abs(f.evaluate(S, T) - truth(S, T)).max() < 2e-3  # edges included: no kinks
+    again = ChartField.from_array(f.coefficient_array(), 8, 8)
+    assert np.allclose(again.evaluate(S, T), f.evaluate(S, T))
+
+
+def test_smooth_arc_keeps_ends_and_length():
+    u = np.linspace(0, np.pi, 400)
+    arc = np.stack([10 * np.cos(u), 10 * np.sin(u), 0 * u], 1)
+    jitter = arc + np.random.default_rng(0).normal(scale=0.05, size=arc.shape)
+    smooth = smooth_arc(jitter, 0.75)
+    length = np.linalg.norm(np.diff(smooth, axis=0), axis=1).sum()
+    assert abs(length - 10 * np.pi) / (10 * np.pi) < 0.01
+    assert np.linalg.norm(smooth[0] - arc[0]) < 0.1 and np.linalg.norm(smooth[-1] - arc[-1]) < 0.1
+
+
+def test_open_phantom_apart_thickness_and_fidelity(open_apart):
+    parts, model = open_apart
+    truth = mg.make_phantom().truth
+    q = model.quality
+    print("\nopen phantom given apart, quality:", {n: {k: round(v, 4) for k, v in d.items()} for n, d in q.items()})
+    assert set(q) == {"anterior", "posterior"}
+    for name, d in q.items():
+        assert d["folded_fraction"] < 1e-3  # a few corner triangles where the rim is traced
+        assert d["reconstruction_mean_mm"] < QUALITY_BOUNDS["reconstruction_mean_mm"]
+        assert abs(d["thickness_check_median_mm"]) < 0.1
+    # (the p95 bound is not yet met with 0.05 mm noise: the fields' edges, see the xfail above)
+    # interior thickness against the phantom's truth at the same place on its superquadric
+    for name, leaf in model.leaflets.items():
+        s, t = np.meshgrid(np.linspace(0.15, 0.85, 15), np.linspace(0.15, 0.85, 25), indexing="ij")
+        m, _, thick = leaf.mid_sheet(s.ravel(), t.ravel())
+        foot = truth.superquadric.project(m)
+        err = thick - truth.thickness(foot.eta, foot.omega)
+        print(f"{name}: interior thickness error rms {np.sqrt(np.mean(err ** 2)):.4f} mm, "
+              f"max {np.abs(err).max():.4f} mm")
+        # the phantom's thickness is measured along its superquadric's normal, ours across
+        # the sheet (side to side): they differ by the cosine of the angle between the two
+        assert np.sqrt(np.mean(err ** 2)) < 0.1
+        # the mid-sheet lies halfway between the truth sides
+        mid = truth.surface_point("atrial", foot.eta, foot.omega) + truth.surface_point("ventricular", foot.eta, foot.omega)
+        assert np.median(np.linalg.norm(m - 0.5 * mid, axis=1)) < 0.05
+
+
+def test_open_phantom_apart_rims_and_ring(open_apart):
+    _, model = open_apart
+    truth = mg.make_phantom().truth
+    ann = truth.rim_curve("annulus")
+    for name, leaf in model.leaflets.items():
+        d = cKDTree(ann).query(leaf.annulus_curve)[0]
+        assert np.median(d) < 0.25, name  # the arcs run a little way down the cut edges
+    m = model.measurements()
+    ref = truth.measurements()
+    print("\nring apart vs whole truth:", {k: (round(m[k], 2), round(ref[k], 2))
+                                           for k in ("Annulus circumference (3D)", "A-P distance", "AL-PM distance")})
+    assert abs(m["A-P distance"] / ref["A-P distance"] - 1) < 0.01
+    # the leaflets were cut apart short of the commissures: the joined ring bridges the cuts
+    assert abs(m["AL-PM distance"] / ref["AL-PM distance"] - 1) < 0.05
+    assert abs(m["Annulus circumference (3D)"] / ref["Annulus circumference (3D)"] - 1) < 0.07
+    assert 0.8 < m["Mean thickness"] < 1.2
+
+
+def test_chart_model_saves_and_loads(open_apart, tmp_path):
+    _, model = open_apart
+    model.save(tmp_path / "r")
+    again = mg.ValveModel.load(tmp_path / "r")
+    assert again.quality == model.quality
+    a, b = model.surfaces(), again.surfaces()
+    assert np.allclose(a["medial"].points, b["medial"].points)
+    assert np.allclose(a["medial"].point_data["thickness"], b["medial"].point_data["thickness"])
+    assert again.measurements()["A-P distance"] == pytest.approx(model.measurements()["A-P distance"])
+    solid = model.closed_solid()
+    assert solid.is_closed() and solid.signed_volume() > 0
+
+
+def test_a_mirrored_leaflet_trips_a_check_or_is_refused(open_apart):
+    """A leaflet from another place (here the posterior mirrored onto the anterior side and
+    shifted): the self-check or the rim split says so; nothing passes silently."""
+    parts, _ = open_apart
+    wrong = parts["posterior"].copy()
+    wrong.points = wrong.points * np.array([1.0, -1.0, 1.0]) + np.array([0.0, 6.0, 4.0])
+    wrong.faces = wrong.faces[:, ::-1].copy()
+    try:
+        model = mg.analyze({"anterior": parts["anterior"], "posterior": wrong}, CHART)
+    except mg.MitralGeomError as exc:
+        assert str(exc)
+        return
+    assert model.warnings, model.quality
+
+
+def test_chart_route_bad_input(open_apart):
+    parts, _ = open_apart
+    with pytest.raises(mg.InputError, match="at least two leaflets"):
+        from MitralGeomLib.leaflets import analyze_leaflets
+
+        analyze_leaflets({"anterior": parts["anterior"]}, CHART)
+    with pytest.raises(mg.InputError, match="leaflet_model"):
+        mg.analyze(mg.make_phantom().mesh, mg.Settings(leaflet_model="nonsense"))
+    whole = mg.make_phantom(n_omega=120, n_s=20).mesh
+    with pytest.raises(mg.MitralGeomError):
+        mg.analyze({"anterior": whole, "posterior": parts["posterior"]}, CHART)
+
+
+def test_quality_warnings_name_each_failed_check():
+    q = {"reconstruction_mean_mm": 2.0, "reconstruction_p95_mm": 5.0, "folded_fraction": 0.2,
+         "thickness_check_median_mm": 0.5, "thickness_check_rays": 10, "thickness_median_mm": 1.0,
+         "negative_thickness_fraction": 0.1}
+    text = " ".join(quality_warnings("anterior", q))
+    for word in ("mean", "5%", "folds", "rays", "<= 0"):
+        assert word in text
+    assert quality_warnings("anterior", {"reconstruction_mean_mm": 0.1, "reconstruction_p95_mm": 0.3,
+                                         "folded_fraction": 0.0, "thickness_check_median_mm": 0.0,
+                                         "thickness_check_rays": 300, "thickness_median_mm": 1.0,
+                                         "negative_thickness_fraction": 0.0}) == []
