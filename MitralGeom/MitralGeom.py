@@ -10,8 +10,13 @@ Slicer's Python console:
     folder = logic.analyze(nodes["segmentation"], ["leaflets"], resultName="Phantom valve")
     logic.updateLevel("Phantom valve", 0.99)            # 99% of the spectral power
     logic.export("Phantom valve", "/tmp/valve", "abaqus")
+
+Segments are analysed through their source representation: a labelmap segment (painted,
+imported from a label map) by the surface of its voxels, computed as the library computes it
+from a label map (`MitralGeomLib.imaging.label_surfaces`), so both give the same numbers.
 """
 
+import json
 import logging
 import os
 import sys
@@ -20,7 +25,9 @@ from typing import Annotated
 import slicer
 import vtk
 from slicer import vtkMRMLModelNode, vtkMRMLScalarVolumeNode, vtkMRMLSegmentationNode
-from slicer.parameterNodeWrapper import WithinRange, parameterNodeWrapper
+from slicer.i18n import tr as _
+from slicer.i18n import translate
+from slicer.parameterNodeWrapper import Choice, WithinRange, parameterNodeWrapper
 from slicer.ScriptedLoadableModule import (ScriptedLoadableModule, ScriptedLoadableModuleLogic,
                                            ScriptedLoadableModuleTest, ScriptedLoadableModuleWidget)
 from slicer.util import VTKObservationMixin
@@ -32,40 +39,134 @@ for _candidate in (_here, os.path.dirname(_here)):
     if os.path.isdir(os.path.join(_candidate, "MitralGeomLib")) and _candidate not in sys.path:
         sys.path.append(_candidate)
 
-#: Packages Slicer does not bundle (Resources/requirements.txt lists the same).
-REQUIREMENTS = {"finufft": "finufft>=2.2", "skimage": "scikit-image>=0.22", "slicerio": "slicerio>=1.0",
-                "threadpoolctl": "threadpoolctl>=3.1"}
+RESOURCES = os.path.join(_here, "Resources")
+#: The Python packages MitralGeom needs that Slicer does not bundle (the one list).
+REQUIREMENTS_FILE = os.path.join(RESOURCES, "requirements.txt")
+#: MitralGeom's terminology context (SNOMED CT codes of the mitral valve apparatus).
+TERMINOLOGY_FILE = os.path.join(RESOURCES, "Terminologies", "MitralGeom.term.json")
 
-#: Segments created for the Segment Editor: name -> (color, SNOMED-CT code of the structure).
-SEGMENTS = {
-    "leaflets": ((0.85, 0.55, 0.35), "91134007"),  # mitral valve leaflet structure
-    "chordae tendineae": ((0.95, 0.9, 0.6), "25526002"),
-    "papillary muscles": ((0.75, 0.2, 0.2), "13456006"),
-}
+POSE_MODES = ["free", "z-axis", "thesis"]
+EXPORT_FORMATS = ["abaqus", "febio", "stl", "vtp", "vtk", "ply", "obj"]
+
+#: Segments that *Create segments* makes (names are data: the analysis finds segments by name).
+LEAFLETS = "leaflets"
+ANTERIOR_LEAFLET = "anterior leaflet"
+POSTERIOR_LEAFLET = "posterior leaflet"
+OTHER_SEGMENTS = ["chordae tendineae", "papillary muscles"]
+#: Library leaflet name of a segment, by the SNOMED CT code of its terminology type.
+LEAFLET_BY_CODE = {"21498007": "anterior", "57793009": "posterior"}
+
+SAMPLE_DATA_CATEGORY = "MitralGeom"
 
 
-def ensureDependencies(requester: str = "MitralGeom") -> bool:
-    """Install the missing Python packages after a confirmation; True when all are there."""
-    import importlib.util
+class AnalysisCancelled(Exception):
+    """The user cancelled a long run: not an error, the scene is left as it was."""
 
-    missing = [req for module, req in REQUIREMENTS.items() if importlib.util.find_spec(module) is None]
-    if not missing:
-        return True
+
+#
+# Python packages
+#
+def loadRequirements() -> list:
+    """Requirement strings of Resources/requirements.txt (comments, blank lines, pip options skipped)."""
+    with open(REQUIREMENTS_FILE, encoding="utf-8") as f:
+        return [line.strip() for line in f if line.strip() and not line.strip().startswith(("#", "-"))]
+
+
+def _slicerPackaging():
+    """slicer.packaging (Slicer 5.12+), else None."""
     try:
-        from slicer.packaging import pip_ensure  # Slicer 5.12+
+        from slicer import packaging
     except ImportError:
-        pip_ensure = None
-    if pip_ensure is not None:
-        from packaging.requirements import Requirement
+        return None
+    return packaging
 
-        pip_ensure([Requirement(r) for r in missing], requester=requester)
+
+def missingRequirements() -> list:
+    """The requirements of Resources/requirements.txt that this Python does not satisfy."""
+    packaging = _slicerPackaging()
+    if packaging is None:
+        return [r for r in loadRequirements() if not _satisfied(r)]
+    return [str(r) for r in packaging.load_requirements(REQUIREMENTS_FILE) if not packaging.pip_check(r)]
+
+
+def _satisfied(requirement: str) -> bool:
+    """Slicer < 5.12: installed at an accepted version (only installed without `packaging`)."""
+    import importlib.metadata
+    import re
+
+    try:
+        from packaging.requirements import Requirement
+    except ImportError:
+        name, spec = re.match(r"[A-Za-z0-9._-]+", requirement).group(0), None
     else:
-        if not slicer.util.confirmOkCancelDisplay(
-                f"MitralGeom needs these Python packages: {', '.join(missing)}. Install them now?",
-                windowTitle="Install Python packages"):
-            return False
-        slicer.util.pip_install(" ".join(missing))
-    return all(importlib.util.find_spec(module) is not None for module in REQUIREMENTS)
+        req = Requirement(requirement)
+        name, spec = req.name, req.specifier
+    try:
+        version = importlib.metadata.version(name)
+    except importlib.metadata.PackageNotFoundError:
+        return False
+    return spec is None or spec.contains(version, prereleases=True)
+
+
+def ensureRequirements(requester: str = "MitralGeom") -> list:
+    """Install the missing packages after the user's confirmation.
+
+    Returns the requirements still missing afterwards: [] when all are there; the list when
+    the user declined, when Slicer runs in testing mode (nothing is installed then) or when
+    the installation did not provide them. A failing pip raises.
+    """
+    missing = missingRequirements()
+    if not missing:
+        return []
+    packaging = _slicerPackaging()
+    if packaging is None:
+        if slicer.app.testingEnabled():
+            logging.info("MitralGeom: testing mode, not installing %s", ", ".join(missing))
+        elif slicer.util.confirmOkCancelDisplay(
+                _("{requester} needs these Python packages:\n\n{packages}\n\n"
+                  "This will modify Slicer's Python environment. Install them now?").format(
+                    requester=requester, packages="\n".join(missing)),
+                windowTitle=_("Install Python packages")):
+            slicer.util.pip_install(missing)
+    else:
+        try:
+            packaging.pip_ensure(missing, requester=requester)
+        except RuntimeError as exc:  # the user declined
+            logging.info("MitralGeom: %s", exc)
+    return missingRequirements()
+
+
+def missingRequirementsMessage(missing) -> str:
+    return _("MitralGeom needs these Python packages, which are not installed: {packages}. Click the button "
+             "again to install them, or run slicer.util.pip_install({args!r}) in the Python console."
+             ).format(packages=", ".join(missing), args=list(missing))
+
+
+#
+# Terminology
+#
+def _terminologyTypes() -> dict:
+    """{3dSlicerLabel: (context name, category dict, type dict)} of MitralGeom's terminology file."""
+    with open(TERMINOLOGY_FILE, encoding="utf-8") as f:
+        doc = json.load(f)
+    context = doc["SegmentationCategoryTypeContextName"]
+    return {t["3dSlicerLabel"]: (context, c, t) for c in doc["SegmentationCodes"]["Category"] for t in c["Type"]}
+
+
+def terminologyEntry(segmentLabel: str) -> str:
+    """Slicer's serialized terminology entry of one of MitralGeom's segments ("leaflets", ...)."""
+    context, category, typ = _terminologyTypes()[segmentLabel]
+    module = getattr(slicer.modules, "terminologies", None)
+    logic = module.logic() if module is not None else None
+    if logic is not None and not logic.IsTerminologyContextLoaded(context):
+        logic.LoadTerminologyFromFile(TERMINOLOGY_FILE)  # so that the terminology selector lists it
+    return slicer.vtkSlicerTerminologiesModuleLogic.SerializeTerminologyEntry(
+        context, category["CodeValue"], category["CodingSchemeDesignator"], category["CodeMeaning"],
+        typ["CodeValue"], typ["CodingSchemeDesignator"], typ["CodeMeaning"], "", "", "", "", "", "", "", "", "", "")
+
+
+def segmentColor(segmentLabel: str) -> tuple:
+    return tuple(v / 255.0 for v in _terminologyTypes()[segmentLabel][2]["recommendedDisplayRGBValue"])
 
 
 #
@@ -74,16 +175,77 @@ def ensureDependencies(requester: str = "MitralGeom") -> bool:
 class MitralGeom(ScriptedLoadableModule):
     def __init__(self, parent):
         ScriptedLoadableModule.__init__(self, parent)
-        self.parent.title = "Mitral Valve Geometry"
-        self.parent.categories = ["Cardiac"]
-        self.parent.dependencies = ["Segmentations", "Markups", "Models", "Tables", "Plots"]
+        self.parent.title = _("Mitral Valve Geometry")
+        self.parent.categories = [translate("qSlicerAbstractCoreModule", "Cardiac")]
+        self.parent.dependencies = ["Segmentations", "Markups", "Models", "Tables", "Plots", "Terminologies"]
         self.parent.contributors = ["MitralGeom developers"]
-        self.parent.helpText = (
+        self.parent.helpText = _(
             "Superquadric and sparse spectral models of mitral valve leaflets: atrial and ventricular "
             "surfaces, medial surface with a thickness field, annulus and free edge, measurements, and "
-            "export for finite-element solvers. Input: a segmentation, a model or a micro-CT/CT volume.")
-        self.parent.acknowledgementText = (
-            "The method is that of the thesis 'The Mitral Valve Computational Anatomy and Geometry Analysis'.")
+            "export for finite-element solvers. Input: a segmentation, a model or a micro-CT/CT volume. "
+            "A labelmap segment is analysed by the surface of its voxels, as the MitralGeomLib library "
+            "computes it from a label map.")
+        self.parent.acknowledgementText = _(
+            "The method is that of the thesis 'The Mitral Valve Computational Anatomy and Geometry Analysis'. "
+            "Sample data: 3-D TEE label maps from the mvtool project (MIT licence).")
+        # Sample Data module entries, once the application has started (the module template's way).
+        if hasattr(slicer.app, "connect"):
+            slicer.app.connect("startupCompleted()", registerSampleData)
+
+
+#
+# Sample data
+#
+def registerSampleData():
+    """Add MitralGeom's sample data sets (shipped with the extension) to the Sample Data module."""
+    import pathlib
+
+    import SampleData
+
+    import MitralGeomLib as mg
+
+    iconsPath = os.path.join(RESOURCES, "Icons")
+    if hasattr(SampleData.SampleDataLogic, "registerCustomSampleDataCategory"):  # Slicer 5.12+
+        SampleData.SampleDataLogic.registerCustomSampleDataCategory(SAMPLE_DATA_CATEGORY, title=_("Mitral valve"))
+    for sampleName, relativePath, nodeName, _labels in SAMPLE_DATA:
+        path = mg.sample_data_path(relativePath)
+        SampleData.SampleDataLogic.registerCustomSampleDataSource(
+            category=SAMPLE_DATA_CATEGORY,
+            sampleName=sampleName,
+            thumbnailFileName=os.path.join(iconsPath, "MitralGeomSampleData.png"),
+            uris=pathlib.Path(path).as_uri(),  # shipped with the extension: no download
+            fileNames=os.path.basename(path),
+            checksums="SHA256:" + _sha256(path),
+            nodeNames=nodeName,
+            loadFileTypes="VolumeFile",
+            loadFileProperties={"labelmap": True},
+        )
+
+
+#: Sample data sets (label maps): (name in the Sample Data module, path in Resources/SampleData,
+#: node name, {label value: segment name}).
+_MVTOOL_LABELS = {1: "annulus", 2: ANTERIOR_LEAFLET, 3: POSTERIOR_LEAFLET}
+SAMPLE_DATA = [
+    ("MitralGeomPhantom", "phantom/phantom_leaflets_label.nii.gz", "MitralGeom phantom leaflets", {1: LEAFLETS}),
+    ("MitralValve3DTEE", "mvtool_3dtee/008_00_gt.nii.gz", "mvtool 008 manual", _MVTOOL_LABELS),
+    ("MitralValve3DTEEPredicted", "mvtool_3dtee/008_00_pred.nii.gz", "mvtool 008 predicted", _MVTOOL_LABELS),
+]
+
+
+def sampleLabelNames(labelmapNode):
+    """{label value: segment name} of a sample data label map (by its node name), else None."""
+    name = labelmapNode.GetName() if labelmapNode is not None else ""
+    for _sample, _path, nodeName, labels in SAMPLE_DATA:
+        if name == nodeName or name.startswith(nodeName + "_"):
+            return labels
+    return None
+
+
+def _sha256(path) -> str:
+    import hashlib
+
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
 
 
 #
@@ -91,6 +253,8 @@ class MitralGeom(ScriptedLoadableModule):
 #
 @parameterNodeWrapper
 class MitralGeomParameterNode:
+    # Ranges here (the GUI takes them from WithinRange); decimals and steps in the .ui (Slicer
+    # warns "Unused annotations" for Decimals / SingleStep annotations).
     inputVolume: vtkMRMLScalarVolumeNode
     inputSegmentation: vtkMRMLSegmentationNode
     inputModel: vtkMRMLModelNode
@@ -98,15 +262,16 @@ class MitralGeomParameterNode:
     timeStep: Annotated[float, WithinRange(0.0001, 0.125)] = 0.001
     iterations: Annotated[int, WithinRange(0, 200)] = 10
     closingMm: Annotated[float, WithinRange(0.0, 5.0)] = 0.5
-    leafletSegments: str = "leaflets"
-    poseMode: str = "free"
+    leafletsApart: bool = False  # closed valve: an anterior and a posterior leaflet segment
+    leafletSegments: str = LEAFLETS
+    poseMode: Annotated[str, Choice(POSE_MODES)] = "free"
     K: Annotated[int, WithinRange(1, 64)] = 16
     L: Annotated[int, WithinRange(1, 128)] = 32
     lam: Annotated[float, WithinRange(0.0, 1.0)] = 1e-4
     resultName: str = "Mitral valve"
     level: Annotated[float, WithinRange(0.5, 1.0)] = 1.0
-    exportFormat: str = "abaqus"
-    exportMinThicknessMm: Annotated[float, WithinRange(0.0, 2.0)] = 0.0  # 0: refuse shells with thickness <= 0
+    exportFormat: Annotated[str, Choice(EXPORT_FORMATS)] = "abaqus"
+    exportMinThicknessMm: Annotated[float, WithinRange(0.0, 2.0)] = 0.0  # 0: refuse <= 0
     populationFolders: str = ""
     mode: Annotated[int, WithinRange(0, 20)] = 0
     modeSd: Annotated[float, WithinRange(-3.0, 3.0)] = 2.0
@@ -122,6 +287,7 @@ class MitralGeomWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.logic = None
         self._parameterNode = None
         self._parameterNodeGuiTag = None
+        self._editorInputs = (None, None)  # (segmentation, volume) last given to the segment editor
 
     def setup(self) -> None:
         ScriptedLoadableModuleWidget.setup(self)
@@ -131,158 +297,241 @@ class MitralGeomWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         uiWidget.setMRMLScene(slicer.mrmlScene)
         self.logic = MitralGeomLogic()
 
-        self.ui.segmentEditorWidget.setMRMLSegmentEditorNode(self.logic.getSegmentEditorNode())
+        self.selectSegmentEditorNode()
         self.ui.exportDirectoryButton.directory = slicer.app.defaultScenePath
 
         self.ui.createPhantomButton.connect("clicked(bool)", self.onCreatePhantom)
+        self.ui.importLabelmapButton.connect("clicked(bool)", self.onImportLabelmap)
         self.ui.preprocessButton.connect("clicked(bool)", self.onPreprocess)
         self.ui.createSegmentsButton.connect("clicked(bool)", self.onCreateSegments)
         self.ui.cleanUpButton.connect("clicked(bool)", self.onCleanUp)
         self.ui.analyzeButton.connect("clicked(bool)", self.onAnalyze)
         self.ui.applyLevelButton.connect("clicked(bool)", self.onApplyLevel)
         self.ui.exportButton.connect("clicked(bool)", self.onExport)
-        self.ui.inputSegmentationSelector.connect("currentNodeChanged(vtkMRMLNode*)", self.onSegmentationChanged)
         self.ui.computeMeanButton.connect("clicked(bool)", self.onComputeMean)
         self.ui.showModeButton.connect("clicked(bool)", self.onShowMode)
 
         self.addObserver(slicer.mrmlScene, slicer.mrmlScene.StartCloseEvent, self.onSceneStartClose)
         self.addObserver(slicer.mrmlScene, slicer.mrmlScene.EndCloseEvent, self.onSceneEndClose)
+        self.addObserver(slicer.mrmlScene, slicer.mrmlScene.EndImportEvent, self.onSceneEndImport)
         self.initializeParameterNode()
 
     def cleanup(self) -> None:
         self.removeObservers()
 
     def enter(self) -> None:
+        self.selectSegmentEditorNode()
+        self.ui.segmentEditorWidget.installKeyboardShortcuts()
         self.initializeParameterNode()
 
     def exit(self) -> None:
-        if self._parameterNode:
+        # The embedded editor's effect (Paint, Scissors ...) must not stay live in the views.
+        self.ui.segmentEditorWidget.setActiveEffect(None)
+        self.ui.segmentEditorWidget.uninstallKeyboardShortcuts()
+        self.ui.segmentEditorWidget.removeViewObservations()
+        self._disconnectParameterNode()
+
+    def _disconnectParameterNode(self) -> None:
+        """Stop the GUI <-> parameter node binding (when there is one)."""
+        if self._parameterNode and self._parameterNodeGuiTag is not None:
             self._parameterNode.disconnectGui(self._parameterNodeGuiTag)
             self._parameterNodeGuiTag = None
-            self.removeObserver(self._parameterNode, vtk.vtkCommand.ModifiedEvent, self._updateButtons)
+            self.removeObserver(self._parameterNode, vtk.vtkCommand.ModifiedEvent, self._onParameterNodeModified)
 
     def onSceneStartClose(self, caller, event) -> None:
         self.setParameterNode(None)
+        self.ui.segmentEditorWidget.setActiveEffect(None)
+        self.ui.segmentEditorWidget.setSegmentationNode(None)
+        self.ui.segmentEditorWidget.setSourceVolumeNode(None)
+        self.ui.segmentEditorWidget.setMRMLSegmentEditorNode(None)
+        self._editorInputs = (None, None)
 
     def onSceneEndClose(self, caller, event) -> None:
+        self.selectSegmentEditorNode()  # the closed scene's editor node is gone
         if self.parent.isEntered:
             self.initializeParameterNode()
+
+    def onSceneEndImport(self, caller, event) -> None:
+        # a loaded scene may bring its own editor node and parameter node
+        self.selectSegmentEditorNode()
+        if self.parent.isEntered:
+            self.initializeParameterNode()
+
+    def selectSegmentEditorNode(self) -> None:
+        node = self.logic.getSegmentEditorNode()
+        if self.ui.segmentEditorWidget.mrmlSegmentEditorNode() is not node:
+            self.ui.segmentEditorWidget.setMRMLSegmentEditorNode(node)
+            self._editorInputs = (None, None)
 
     def initializeParameterNode(self) -> None:
         self.setParameterNode(self.logic.getParameterNode())
 
     def setParameterNode(self, inputParameterNode) -> None:
-        if self._parameterNode:
-            self._parameterNode.disconnectGui(self._parameterNodeGuiTag)
-            self.removeObserver(self._parameterNode, vtk.vtkCommand.ModifiedEvent, self._updateButtons)
+        self._disconnectParameterNode()
         self._parameterNode = inputParameterNode
         if self._parameterNode:
             self._parameterNodeGuiTag = self._parameterNode.connectGui(self.ui)
-            self.addObserver(self._parameterNode, vtk.vtkCommand.ModifiedEvent, self._updateButtons)
-            self._updateButtons()
+            self.addObserver(self._parameterNode, vtk.vtkCommand.ModifiedEvent, self._onParameterNodeModified)
+            self._onParameterNodeModified()
 
-    def _updateButtons(self, caller=None, event=None) -> None:
+    def _onParameterNodeModified(self, caller=None, event=None) -> None:
+        self._syncSegmentEditor()
+        self._updateButtons()
+
+    def _syncSegmentEditor(self) -> None:
+        """Give the embedded editor the chosen segmentation and volume when they change."""
+        p = self._parameterNode
+        if p is None:
+            return
+        inputs = (p.inputSegmentation, p.inputVolume)
+        if inputs == self._editorInputs:
+            return
+        self._editorInputs = inputs
+        editor = self.ui.segmentEditorWidget
+        if editor.segmentationNode() is not inputs[0]:
+            editor.setSegmentationNode(inputs[0])
+        if inputs[1] is not None and editor.sourceVolumeNode() is not inputs[1]:
+            editor.setSourceVolumeNode(inputs[1])
+
+    def _updateButtons(self) -> None:
         p = self._parameterNode
         hasInput = bool(p and (p.inputSegmentation or p.inputModel))
         self.ui.analyzeButton.enabled = hasInput
         self.ui.preprocessButton.enabled = bool(p and p.inputVolume)
+        self.ui.importLabelmapButton.enabled = bool(p and p.inputVolume and p.inputVolume.IsA("vtkMRMLLabelMapVolumeNode"))
         self.ui.cleanUpButton.enabled = bool(p and p.inputSegmentation)
         self.ui.createSegmentsButton.enabled = bool(p and p.inputSegmentation)
         done = bool(p and self.logic.hasResult(p.resultName))
         self.ui.applyLevelButton.enabled = done
         self.ui.exportButton.enabled = done
 
-    def onSegmentationChanged(self, node) -> None:
-        self.ui.segmentEditorWidget.setSegmentationNode(node)
-        if self._parameterNode and self._parameterNode.inputVolume:
-            self.ui.segmentEditorWidget.setSourceVolumeNode(self._parameterNode.inputVolume)
+    def _checkRequirements(self) -> bool:
+        """Offer to install the missing packages; say what is missing when they still are."""
+        with slicer.util.tryWithErrorDisplay(_("Installing MitralGeom's Python packages failed."), waitCursor=True):
+            missing = ensureRequirements(requester=_("Mitral Valve Geometry"))
+        if missing:
+            message = missingRequirementsMessage(missing)
+            self.ui.statusLabel.text = message
+            slicer.util.warningDisplay(message, windowTitle=_("Python packages missing"))
+            return False
+        return True
 
     # --- actions
     def onCreatePhantom(self) -> None:
-        with slicer.util.tryWithErrorDisplay("Could not create the phantom.", waitCursor=True):
+        with slicer.util.tryWithErrorDisplay(_("Could not create the phantom."), waitCursor=True):
             nodes = self.logic.createPhantom()
-            self._parameterNode.inputModel = nodes["model"]
-            self._parameterNode.inputSegmentation = nodes["segmentation"]
-            self._parameterNode.inputVolume = nodes["volume"]
-            self.ui.statusLabel.text = "Phantom created: analyse its 'leaflets' segment."
+            p = self._parameterNode
+            p.inputVolume = nodes["volume"]
+            p.inputModel = nodes["model"]
+            p.inputSegmentation = nodes["segmentation"]
+            p.leafletsApart = False
+            p.leafletSegments = LEAFLETS
+            self.ui.statusLabel.text = _("Phantom created: analyse its '{name}' segment.").format(name=LEAFLETS)
+
+    def onImportLabelmap(self) -> None:
+        p = self._parameterNode
+        with slicer.util.tryWithErrorDisplay(_("Could not make segments from the label map."), waitCursor=True):
+            segmentation = self.logic.segmentationFromLabelmap(p.inputVolume)
+            p.inputSegmentation = segmentation
+            names = [segmentation.GetSegmentation().GetNthSegment(i).GetName()
+                     for i in range(segmentation.GetSegmentation().GetNumberOfSegments())]
+            apart = self.logic.leafletSegmentNames(True)
+            p.leafletsApart = all(n in names for n in apart)
+            if p.leafletsApart:
+                p.leafletSegments = ", ".join(apart)
+            elif LEAFLETS in names:
+                p.leafletSegments = LEAFLETS
+            self.ui.statusLabel.text = _("Segments: {names}").format(names=", ".join(names))
 
     def onPreprocess(self) -> None:
         p = self._parameterNode
-        with slicer.util.tryWithErrorDisplay("Denoising failed.", waitCursor=True):
+        with slicer.util.tryWithErrorDisplay(_("Denoising failed."), waitCursor=True):
             out = self.logic.preprocess(p.inputVolume, p.medianRadius, p.timeStep, p.iterations)
             p.inputVolume = out
-            self.ui.statusLabel.text = f"Denoised volume: {out.GetName()}"
+            self.ui.statusLabel.text = _("Denoised volume: {name}").format(name=out.GetName())
 
     def onCreateSegments(self) -> None:
-        with slicer.util.tryWithErrorDisplay("Could not create the segments.", waitCursor=True):
-            self.logic.createStandardSegments(self._parameterNode.inputSegmentation)
+        p = self._parameterNode
+        with slicer.util.tryWithErrorDisplay(_("Could not create the segments."), waitCursor=True):
+            self.logic.createStandardSegments(p.inputSegmentation, p.leafletsApart)
+            p.leafletSegments = ", ".join(self.logic.leafletSegmentNames(p.leafletsApart))
+            self.ui.statusLabel.text = _("Segments ready: paint them, then analyse '{names}'.").format(
+                names=p.leafletSegments)
 
     def onCleanUp(self) -> None:
         p = self._parameterNode
-        with slicer.util.tryWithErrorDisplay("Clean-up failed.", waitCursor=True):
-            name = p.leafletSegments.split(",")[0].strip()
-            self.logic.cleanUpSegment(p.inputSegmentation, name, p.inputVolume, p.closingMm)
+        with slicer.util.tryWithErrorDisplay(_("Clean-up failed."), waitCursor=True):
+            names = [n.strip() for n in p.leafletSegments.split(",") if n.strip()]
+            for name in names:
+                self.logic.cleanUpSegment(p.inputSegmentation, name, p.inputVolume, p.closingMm)
+            self.ui.statusLabel.text = _("Cleaned up: {names}").format(names=", ".join(names))
 
     def onAnalyze(self) -> None:
         p = self._parameterNode
-        if not ensureDependencies():
+        if not self._checkRequirements():
             return
-        progress = slicer.util.createProgressDialog(windowTitle="Mitral valve analysis", labelText="Starting",
-                                                    maximum=100)
-        cancelled = []
+        progress = slicer.util.createProgressDialog(windowTitle=_("Mitral valve analysis"),
+                                                    labelText=_("Starting"), maximum=100)
 
         def report(fraction, message=""):
             progress.setValue(int(100 * fraction))
             progress.labelText = message
             slicer.app.processEvents()
             if progress.wasCanceled:
-                cancelled.append(True)
-                raise RuntimeError("analysis cancelled")
+                raise AnalysisCancelled()
 
+        cancelled = False
         try:
-            with slicer.util.tryWithErrorDisplay("The analysis failed.", waitCursor=True):
-                if p.inputSegmentation:
-                    names = [n.strip() for n in p.leafletSegments.split(",") if n.strip()]
-                    self.logic.analyze(p.inputSegmentation, names, p.resultName, p.poseMode, p.K, p.L, p.lam, report)
-                else:
-                    self.logic.analyze(p.inputModel, None, p.resultName, p.poseMode, p.K, p.L, p.lam, report)
-                self.ui.statusLabel.text = f"Results in folder '{p.resultName}'."
+            with slicer.util.tryWithErrorDisplay(_("The analysis failed."), waitCursor=True):
+                try:
+                    if p.inputSegmentation:
+                        names = [n.strip() for n in p.leafletSegments.split(",") if n.strip()]
+                        self.logic.analyze(p.inputSegmentation, names, p.resultName, p.poseMode, p.K, p.L, p.lam,
+                                           report)
+                    else:
+                        self.logic.analyze(p.inputModel, None, p.resultName, p.poseMode, p.K, p.L, p.lam, report)
+                except AnalysisCancelled:
+                    cancelled = True
         finally:
             progress.close()
-            if cancelled:
-                self.ui.statusLabel.text = "Analysis cancelled."
             self._updateButtons()
+        if cancelled:
+            self.ui.statusLabel.text = _("Analysis cancelled; the scene is unchanged.")
+        else:
+            self.ui.statusLabel.text = _("Results in folder '{name}'.").format(name=p.resultName)
 
     def onApplyLevel(self) -> None:
         p = self._parameterNode
-        with slicer.util.tryWithErrorDisplay("Could not update the surfaces.", waitCursor=True):
+        with slicer.util.tryWithErrorDisplay(_("Could not update the surfaces."), waitCursor=True):
             self.logic.updateLevel(p.resultName, p.level)
+            self.ui.statusLabel.text = _("Surfaces at {percent:.1f}% of the spectral power.").format(
+                percent=100 * p.level)
 
     def onExport(self) -> None:
         p = self._parameterNode
-        with slicer.util.tryWithErrorDisplay("Export failed.", waitCursor=True):
-            files = self.logic.export(p.resultName, self.ui.exportDirectoryButton.directory, p.exportFormat,
+        directory = self.ui.exportDirectoryButton.directory
+        with slicer.util.tryWithErrorDisplay(_("Export failed."), waitCursor=True):
+            files = self.logic.export(p.resultName, directory, p.exportFormat,
                                       p.level if p.level < 1.0 else None, p.exportMinThicknessMm or None)
-            self.ui.statusLabel.text = f"Wrote {len(files)} file(s) to {self.ui.exportDirectoryButton.directory}"
-
+            self.ui.statusLabel.text = _("Wrote {count} file(s) to {directory}").format(count=len(files),
+                                                                                     directory=directory)
 
     def onComputeMean(self) -> None:
         p = self._parameterNode
-        if not ensureDependencies():
+        if not self._checkRequirements():
             return
-        with slicer.util.tryWithErrorDisplay("Could not compute the population mean.", waitCursor=True):
+        with slicer.util.tryWithErrorDisplay(_("Could not compute the population mean."), waitCursor=True):
             folders = [f.strip() for f in p.populationFolders.split(",") if f.strip()]
-            directory = self.ui.populationDirectoryButton.directory
-            directories = [os.path.join(directory, d) for d in sorted(os.listdir(directory))
-                           if os.path.isfile(os.path.join(directory, d, "model.json"))] if directory else []
+            directory = self.ui.populationDirectoryPathLineEdit.currentPath.strip()  # empty: none chosen
+            directories = self.logic.resultDirectories(directory) if directory else []
             pop = self.logic.computePopulation(folders, directories)
             self.ui.modeSpinBox.maximum = max(0, len(pop.modes) - 1)
-            self.ui.statusLabel.text = (f"Mean of {len(pop.valves)} valves; mode 1 explains "
-                                        f"{100 * pop.explained_variance_ratio[0]:.0f}% of the variance.")
+            self.ui.statusLabel.text = _("Mean of {count} valves; mode 1 explains {percent:.0f}% of the variance.").format(
+                count=len(pop.valves), percent=100 * pop.explained_variance_ratio[0])
 
     def onShowMode(self) -> None:
         p = self._parameterNode
-        with slicer.util.tryWithErrorDisplay("Could not show the mode.", waitCursor=True):
+        with slicer.util.tryWithErrorDisplay(_("Could not show the mode."), waitCursor=True):
             self.logic.showMode(p.mode, p.modeSd)
 
 
@@ -292,17 +541,27 @@ class MitralGeomWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
 class MitralGeomLogic(ScriptedLoadableModuleLogic):
     """Everything the widget does, usable from the Python console (see the module docstring)."""
 
+    #: Singleton tag of the embedded Segment Editor's node (not the Segment Editor module's).
+    SEGMENT_EDITOR_SINGLETON_TAG = "MitralGeomSegmentEditor"
+
     def __init__(self) -> None:
         ScriptedLoadableModuleLogic.__init__(self)
-        self._segmentEditorNode = None
+        self.population = None
 
     def getParameterNode(self):
         return MitralGeomParameterNode(super().getParameterNode())
 
     def getSegmentEditorNode(self):
-        if self._segmentEditorNode is None:
-            self._segmentEditorNode = slicer.mrmlScene.AddNewNodeByClass("vtkMRMLSegmentEditorNode", "MitralGeom editor")
-        return self._segmentEditorNode
+        """The embedded editor's node, one per scene (made again after the scene is closed)."""
+        scene = slicer.mrmlScene
+        node = scene.GetSingletonNode(self.SEGMENT_EDITOR_SINGLETON_TAG, "vtkMRMLSegmentEditorNode")
+        if node is None:
+            node = scene.CreateNodeByClass("vtkMRMLSegmentEditorNode")
+            node.UnRegister(None)
+            node.SetSingletonTag(self.SEGMENT_EDITOR_SINGLETON_TAG)
+            node.SetName("MitralGeom segment editor")
+            node = scene.AddNode(node)
+        return node
 
     def hasResult(self, resultName: str) -> bool:
         from MitralGeomLib import mrml
@@ -314,7 +573,8 @@ class MitralGeomLogic(ScriptedLoadableModuleLogic):
             return False
 
     def createPhantom(self, spacing: float = 0.25) -> dict:
-        """The library's phantom valve as a model, a segmentation ('leaflets') and a volume."""
+        """The library's phantom valve: its exact surface as a model, its voxels (``spacing``
+        mm) as the 'leaflets' labelmap segment and a micro-CT-like volume on the same grid."""
         import sitkUtils
 
         import MitralGeomLib as mg
@@ -323,42 +583,83 @@ class MitralGeomLogic(ScriptedLoadableModuleLogic):
 
         scene = slicer.mrmlScene
         phantom = mg.make_phantom()
-        model = mrml.update_model_node(scene.AddNewNodeByClass("vtkMRMLModelNode", "phantom leaflets"), phantom.mesh)
-        segmentation = scene.AddNewNodeByClass("vtkMRMLSegmentationNode", "phantom segmentation")
-        segmentation.CreateDefaultDisplayNodes()
-        ras = phantom.mesh.copy()
-        ras.points = ras.points * [-1.0, -1.0, 1.0]
-        segmentation.GetSegmentation().SetSourceRepresentationName("Closed surface")
-        segmentation.AddSegmentFromClosedSurfaceRepresentation(mg.mesh.to_vtk(ras), "leaflets", SEGMENTS["leaflets"][0])
         image = make_phantom_image(phantom, spacing=spacing)
-        volume = sitkUtils.PushVolumeToSlicer(image.image, name="phantom micro-CT")
+        volume = scene.AddNewNodeByClass("vtkMRMLScalarVolumeNode", scene.GenerateUniqueName("phantom micro-CT"))
+        sitkUtils.PushVolumeToSlicer(image.image, targetNode=volume)
+        volume.CreateDefaultDisplayNodes()
+        model = scene.AddNewNodeByClass("vtkMRMLModelNode", scene.GenerateUniqueName("phantom leaflets"))
+        mrml.update_model_node(model, phantom.mesh)
+        segmentation = scene.AddNewNodeByClass("vtkMRMLSegmentationNode", scene.GenerateUniqueName("phantom segmentation"))
+        segmentation.CreateDefaultDisplayNodes()
+        segmentation.SetReferenceImageGeometryParameterFromVolumeNode(volume)
+        segId = self._addSegment(segmentation, LEAFLETS)
+        labelmap = self._scratchLabelmap()
+        try:
+            sitkUtils.PushVolumeToSlicer(image.tissue_mask, targetNode=labelmap)
+            self._importVoxels(labelmap, segmentation, segId)
+        finally:
+            self._removeScratch(labelmap)
+        segmentation.CreateClosedSurfaceRepresentation()  # to show it in 3-D; the source stays the labelmap
         return {"model": model, "segmentation": segmentation, "volume": volume}
 
+    def segmentationFromLabelmap(self, labelmapNode, names: dict | None = None):
+        """A segmentation with one segment per label of a label-map volume (names from ``names``,
+        else the sample data's own, else "label <value>"), with MitralGeom's terminology where a
+        name is one of its segments."""
+        from MitralGeomLib import mrml
+
+        names = names or sampleLabelNames(labelmapNode) or {}
+        scene = slicer.mrmlScene
+        segmentation = scene.AddNewNodeByClass("vtkMRMLSegmentationNode",
+                                               scene.GenerateUniqueName(labelmapNode.GetName() + " segments"))
+        segmentation.CreateDefaultDisplayNodes()
+        mrml.labelmap_to_segmentation(scene, labelmapNode, names, segmentation)
+        types = _terminologyTypes()
+        for i in range(segmentation.GetSegmentation().GetNumberOfSegments()):
+            segment = segmentation.GetSegmentation().GetNthSegment(i)
+            if segment.GetName() in types:
+                segment.SetTerminology(terminologyEntry(segment.GetName()))
+                segment.SetColor(*segmentColor(segment.GetName()))
+        return segmentation
+
     def preprocess(self, volumeNode, medianRadius: int = 1, timeStep: float = 0.001, iterations: int = 10):
-        """Median + curvature flow into a new volume node."""
+        """Median + curvature flow into a new volume node '<name> denoised'."""
         import sitkUtils
 
         from MitralGeomLib import imaging
 
         image = sitkUtils.PullVolumeFromSlicer(volumeNode)
         out = imaging.denoise(image, medianRadius, timeStep, iterations)
-        return sitkUtils.PushVolumeToSlicer(out, name=slicer.mrmlScene.GenerateUniqueName(volumeNode.GetName() + " denoised"))
+        scene = slicer.mrmlScene
+        node = scene.AddNewNodeByClass("vtkMRMLScalarVolumeNode", scene.GenerateUniqueName(volumeNode.GetName() + " denoised"))
+        sitkUtils.PushVolumeToSlicer(out, targetNode=node)
+        node.CreateDefaultDisplayNodes()
+        return node
 
-    def createStandardSegments(self, segmentationNode) -> list:
-        """Empty segments for leaflets, chordae and papillary muscles (standard names and colours)."""
+    @staticmethod
+    def leafletSegmentNames(leafletsApart: bool = False) -> list:
+        """The leaflet segments: one 'leaflets' segment (open valve), or one per leaflet (closed valve)."""
+        return [ANTERIOR_LEAFLET, POSTERIOR_LEAFLET] if leafletsApart else [LEAFLETS]
+
+    def createStandardSegments(self, segmentationNode, leafletsApart: bool = False) -> list:
+        """Empty segments, with their colours and terminology, for the leaflets (one segment, or
+        anterior and posterior leaflets for a closed valve), chordae and papillary muscles.
+        Segments that exist already are left alone. Returns the ids of the new segments."""
+        if segmentationNode is None:
+            raise ValueError(_("Choose a segmentation first."))
         segmentation = segmentationNode.GetSegmentation()
         made = []
-        for name, (color, code) in SEGMENTS.items():
+        for name in self.leafletSegmentNames(leafletsApart) + OTHER_SEGMENTS:
             if not segmentation.GetSegmentIdBySegmentName(name):
-                segId = segmentation.AddEmptySegment("", name, color)
-                segment = segmentation.GetSegment(segId)
-                # SNOMED-CT anatomy code, in Slicer's terminology-entry form
-                segment.SetTag(segment.GetTerminologyEntryTagName(),
-                               "Segmentation category and type - 3D Slicer General Anatomy list"
-                               f"~SCT^123037004^Anatomical Structure~SCT^{code}^{name}~^^"
-                               "~Anatomic codes - DICOM master list~^^~^^")
-                made.append(segId)
+                made.append(self._addSegment(segmentationNode, name))
         return made
+
+    @staticmethod
+    def _addSegment(segmentationNode, name: str) -> str:
+        segmentation = segmentationNode.GetSegmentation()
+        segId = segmentation.AddEmptySegment("", name, segmentColor(name))
+        segmentation.GetSegment(segId).SetTerminology(terminologyEntry(name))
+        return segId
 
     def cleanUpSegment(self, segmentationNode, segmentName: str, referenceVolume=None, closingMm: float = 0.5):
         """Closing and largest-component clean-up of one segment, with the library's morphology."""
@@ -367,30 +668,86 @@ class MitralGeomLogic(ScriptedLoadableModuleLogic):
         from MitralGeomLib import imaging, mrml
 
         segId = mrml.segment_id_by_name(segmentationNode, segmentName)
-        labelmap = slicer.mrmlScene.AddNewNodeByClass("vtkMRMLLabelMapVolumeNode")
+        if mrml.segment_source_representation(segmentationNode) != "labelmap":
+            # voxel clean-up edits the labelmap: make it the source (as the Segment Editor does)
+            segmentationNode.CreateBinaryLabelmapRepresentation()
+            segmentationNode.SetSourceRepresentationToBinaryLabelmap()
+        labelmap = self._scratchLabelmap()
         try:
             ids = vtk.vtkStringArray()
             ids.InsertNextValue(segId)
-            slicer.modules.segmentations.logic().ExportSegmentsToLabelmapNode(segmentationNode, ids, labelmap, referenceVolume)
+            if not slicer.modules.segmentations.logic().ExportSegmentsToLabelmapNode(segmentationNode, ids, labelmap,
+                                                                                     referenceVolume):
+                raise RuntimeError(_("Could not export segment '{name}' to a label map.").format(name=segmentName))
             mask = sitkUtils.PullVolumeFromSlicer(labelmap)
             cleaned = imaging.clean_mask(mask, closing_mm=closingMm)
             sitkUtils.PushVolumeToSlicer(cleaned, targetNode=labelmap)
-            slicer.util.updateSegmentBinaryLabelmapFromArray(slicer.util.arrayFromVolume(labelmap), segmentationNode,
-                                                             segId, labelmap)
+            self._importVoxels(labelmap, segmentationNode, segId)
         finally:
-            slicer.mrmlScene.RemoveNode(labelmap)
+            self._removeScratch(labelmap)
+
+    @staticmethod
+    def _scratchLabelmap():
+        """A label-map volume for intermediate voxels, hidden from the GUI's node lists."""
+        node = slicer.mrmlScene.CreateNodeByClass("vtkMRMLLabelMapVolumeNode")
+        node.UnRegister(None)
+        node.SetName(slicer.mrmlScene.GenerateUniqueName("MitralGeom scratch"))
+        node.SetHideFromEditors(True)
+        node.SetSaveWithScene(False)
+        return slicer.mrmlScene.AddNode(node)
+
+    @staticmethod
+    def _removeScratch(node):
+        display = node.GetDisplayNode()
+        if display is not None:
+            slicer.mrmlScene.RemoveNode(display)
+        slicer.mrmlScene.RemoveNode(node)
+
+    @staticmethod
+    def _importVoxels(labelmap, segmentationNode, segId):
+        """Label 1 of a label-map volume becomes the voxels of the segment ``segId``."""
+        ids = vtk.vtkStringArray()
+        ids.InsertNextValue(segId)
+        if not slicer.modules.segmentations.logic().ImportLabelmapToSegmentationNode(labelmap, segmentationNode, ids):
+            name = segmentationNode.GetSegmentation().GetSegment(segId).GetName()
+            raise RuntimeError(_("Could not update segment '{name}'.").format(name=name))
+
+    @staticmethod
+    def leafletName(segment) -> str:
+        """The library's name of the leaflet in a segment: 'anterior' / 'posterior' by the
+        segment's terminology (else by its name), else the segment's name."""
+        entry = slicer.vtkSlicerTerminologyEntry()
+        terminology = segment.GetTerminology()
+        if terminology and slicer.vtkSlicerTerminologiesModuleLogic.DeserializeTerminologyEntry(terminology, entry):
+            code = entry.GetTypeObject().GetCodeValue() if entry.GetTypeObject() else None
+            if code in LEAFLET_BY_CODE:
+                return LEAFLET_BY_CODE[code]
+        words = segment.GetName().lower().split()
+        for side in ("anterior", "posterior"):
+            if side in words:
+                return side
+        return segment.GetName()
 
     def analyze(self, inputNode, segmentNames=None, resultName: str = "Mitral valve", poseMode: str = "free",
                 K: int = 16, L: int = 32, lam: float = 1e-4, progress=None):
-        """Analyse segments (each a leaflet, one shared superquadric) or a model; results in a folder."""
+        """Analyse segments (each a leaflet, one shared superquadric) or a model; results in a folder.
+
+        A labelmap segment is analysed by the surface of its voxels, made as the library makes
+        it from a label map (`MitralGeomLib.mrml.mesh_from_segment`)."""
         import MitralGeomLib as mg
         from MitralGeomLib import mrml
 
         if inputNode is None:
-            raise ValueError("Choose a segmentation or a model to analyse.")
+            raise ValueError(_("Choose a segmentation or a model to analyse."))
+        missing = missingRequirements()
+        if missing:
+            raise RuntimeError(missingRequirementsMessage(missing))
         if inputNode.IsA("vtkMRMLSegmentationNode"):
-            names = segmentNames or ["leaflets"]
-            meshes = {n: mrml.mesh_from_segment(inputNode, mrml.segment_id_by_name(inputNode, n)) for n in names}
+            segmentation = inputNode.GetSegmentation()
+            meshes = {}
+            for name in segmentNames or [LEAFLETS]:
+                segId = mrml.segment_id_by_name(inputNode, name)
+                meshes[self.leafletName(segmentation.GetSegment(segId))] = mrml.mesh_from_segment(inputNode, segId)
             if len(meshes) == 1:
                 meshes = {"valve": next(iter(meshes.values()))}
         else:
@@ -410,6 +767,14 @@ class MitralGeomLogic(ScriptedLoadableModuleLogic):
         model = mrml.model_from_scene(slicer.mrmlScene, resultName)
         return mrml.model_to_scene(slicer.mrmlScene, model, resultName, level=None if level >= 1.0 else level)
 
+    @staticmethod
+    def resultDirectories(directory: str) -> list:
+        """The result directories (written by ``mitralgeom analyze``) inside a directory."""
+        if not os.path.isdir(directory):
+            raise ValueError(_("'{directory}' is not a directory.").format(directory=directory))
+        return [os.path.join(directory, d) for d in sorted(os.listdir(directory))
+                if os.path.isfile(os.path.join(directory, d, "model.json"))]
+
     def computePopulation(self, folderNames=(), resultDirectories=(), meanName: str = "Population mean"):
         """Mean valve and modes of analysed valves: result folders in the scene and/or result
         directories written by ``mitralgeom analyze``; the mean goes into its own folder."""
@@ -417,6 +782,9 @@ class MitralGeomLogic(ScriptedLoadableModuleLogic):
         from MitralGeomLib.model import ValveModel
         from MitralGeomLib.population import analyze_population
 
+        missing = missingRequirements()
+        if missing:
+            raise RuntimeError(missingRequirementsMessage(missing))
         models = {name: mrml.model_from_scene(slicer.mrmlScene, name) for name in folderNames}
         models.update({os.path.basename(os.path.normpath(d)): ValveModel.load(d) for d in resultDirectories})
         self.population = analyze_population(models)
@@ -428,10 +796,9 @@ class MitralGeomLogic(ScriptedLoadableModuleLogic):
         """The valve at mean + k SD along a mode, in its own folder (updated in place)."""
         from MitralGeomLib import mrml
 
-        population = getattr(self, "population", None)
-        if population is None:
-            raise ValueError("Compute the population mean first.")
-        return mrml.model_to_scene(slicer.mrmlScene, population.model_along_mode(mode, standardDeviations), name)
+        if self.population is None:
+            raise ValueError(_("Compute the population mean first."))
+        return mrml.model_to_scene(slicer.mrmlScene, self.population.model_along_mode(mode, standardDeviations), name)
 
     def export(self, resultName: str, directory: str, fmt: str = "abaqus", level=None, minThicknessMm=None) -> list:
         from MitralGeomLib import mrml
@@ -445,7 +812,7 @@ class MitralGeomLogic(ScriptedLoadableModuleLogic):
 # Test
 #
 class MitralGeomTest(ScriptedLoadableModuleTest):
-    """The whole path on the phantom, inside Slicer."""
+    """The whole path on the phantom, inside Slicer, against the phantom's known truth."""
 
     def setUp(self):
         slicer.mrmlScene.Clear()
@@ -459,17 +826,50 @@ class MitralGeomTest(ScriptedLoadableModuleTest):
 
         import numpy as np
 
+        import MitralGeomLib as mg
+
         self.delayDisplay("Creating the phantom")
         logic = MitralGeomLogic()
-        nodes = logic.createPhantom(spacing=0.4)
+        nodes = logic.createPhantom()
         self.assertIsNotNone(nodes["volume"].GetImageData())
-        self.delayDisplay("Analysing its leaflets")
-        logic.analyze(nodes["segmentation"], ["leaflets"], "Phantom valve", K=8, L=16)
+        segmentation = nodes["segmentation"]
+        self.assertEqual(segmentation.GetSegmentation().GetSourceRepresentationName(), "Binary labelmap")
+        self.delayDisplay("Analysing its leaflets segment")
+        logic.analyze(segmentation, [LEAFLETS], "Phantom valve")
+        from MitralGeomLib import mrml
+
+        model = mrml.model_from_scene(slicer.mrmlScene, "Phantom valve")
+        # medial thickness against the phantom's truth field (RMS over the medial surface)
+        errors = phantomThicknessErrors(model, mg.make_phantom())
+        self.assertLess(float(np.sqrt(np.mean(errors ** 2))), 0.05)
         medial = slicer.util.getNode("medial surface")
         thickness = slicer.util.arrayFromModelPointData(medial, "thickness")
-        self.assertTrue(0.5 < float(np.median(thickness)) < 1.6)
+        self.assertTrue(np.allclose(thickness, model.surfaces()["medial"].point_data["thickness"]))
         logic.updateLevel("Phantom valve", 0.99)
         with tempfile.TemporaryDirectory() as tmp:
             files = logic.export("Phantom valve", tmp, "abaqus")
             self.assertTrue(os.path.exists(files[0]))
         self.delayDisplay("Test passed")
+
+
+def phantomThicknessErrors(model, phantom, s_range=(0.05, 0.95)):
+    """Medial thickness of an analysed phantom minus the truth's full thickness measured along
+    the truth medial surface's normal, on the medial rows inside ``s_range`` (mm)."""
+    import numpy as np
+
+    truth = phantom.truth
+    sq = truth.superquadric
+    medial = model.surfaces()["medial"]
+    pr = sq.project(medial.points)
+
+    def truthMedial(eta, omega):
+        return sq.point(eta, omega) + truth.medial_deviation(eta, omega)[:, None] * sq.normal(eta, omega)
+
+    h = 1e-5
+    normal = np.cross(truthMedial(pr.eta + h, pr.omega) - truthMedial(pr.eta - h, pr.omega),
+                      truthMedial(pr.eta, pr.omega + h) - truthMedial(pr.eta, pr.omega - h))
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    expected = truth.thickness(pr.eta, pr.omega) * np.abs(np.einsum("ij,ij->i", normal, sq.normal(pr.eta, pr.omega)))
+    rows = np.repeat(np.linspace(0, 1, model.settings.n_s), model.settings.n_omega)
+    inner = (rows > s_range[0]) & (rows < s_range[1])
+    return (medial.point_data["thickness"] - expected)[inner]

@@ -22,8 +22,10 @@ set(MODULE_PYTHON_SCRIPTS
   mesh.py
   partition.py
   phantom.py
+  phantom_closed.py
   population.py
   reconstruct.py
+  repair.py
   report.py
   sheet.py
   spectral.py

@@ -28,7 +28,7 @@ from scipy.sparse.linalg import splu
 
 from .errors import FitError, InputError
 from .mesh import Mesh
-from .spectral import SpectralField, SpectralSettings, fit_field
+from .spectral import SpectralField, SpectralSettings, fit_field_and_trend
 
 POLY_DEGREE = 3
 
@@ -111,7 +111,7 @@ def chart_orders(n_samples: int, length_mm: float, width_mm: float, spacing_mm: 
 def _legendre_design(s, t, degree: int = POLY_DEGREE) -> np.ndarray:
     vs = legendre.legvander(2.0 * np.asarray(s) - 1.0, degree)
     vt = legendre.legvander(2.0 * np.asarray(t) - 1.0, degree)
-    return (vs[:, :, None] * vt[:, None, :]).reshape(len(vs), -1)
+    return (vs[:, :, None] * vt[:, None, :]).reshape(len(vs), (degree + 1) ** 2)
 
 
 @dataclass
@@ -135,6 +135,9 @@ class ChartField:
     def with_cosine(self, cosine: SpectralField) -> "ChartField":
         return ChartField(self.polynomial, cosine)
 
+    def __sub__(self, other: "ChartField") -> "ChartField":
+        return ChartField(self.polynomial - other.polynomial, self.cosine - other.cosine)
+
     def coefficient_array(self) -> np.ndarray:
         """Polynomial and cosine coefficients in one complex vector (for saving)."""
         return np.concatenate([self.polynomial.astype(np.complex128), self.cosine.coefficients.ravel()])
@@ -147,34 +150,28 @@ class ChartField:
 
 
 def fit_chart_field(s, t, values, weights, K: int, L: int, settings: SpectralSettings | None = None,
-                    fill_gaps=None, rounds: int = 4) -> ChartField:
-    """Fit a `ChartField` to samples (s_i, t_i, v_i) with quadrature weights.
+                    fill_gaps=None) -> ChartField:
+    """Fit a `ChartField` to samples (s_i, t_i, v_i) with quadrature weights: the cosine
+    modes by the LASSO and the polynomial unpenalised, jointly (`spectral.fit_field_and_trend`).
 
     ``fill_gaps(s, t, predict, weight)``, if given, returns extra samples (s, t, value,
-    weight) for where the chart has none, from the polynomial part ``predict(s, t)``.
+    weight) for where the chart has none, from a first polynomial fit ``predict(s, t)``.
     """
     s, t, v, w = (np.asarray(a, float).ravel() for a in (s, t, values, weights))
     if len(v) < (POLY_DEGREE + 1) ** 2 * 2:
         raise FitError(f"{len(v)} samples are too few for a leaflet field (need at least "
                        f"{(POLY_DEGREE + 1) ** 2 * 2}); give a finer mesh.")
-    design = _legendre_design(s, t)
-    sw = np.sqrt(w / w.sum())
-    base = settings or SpectralSettings()
-    spec = SpectralSettings(K, L, base.lam, base.tol, base.max_iter, base.debias)
-    poly = np.linalg.lstsq(design * sw[:, None], v * sw, rcond=None)[0]
     if fill_gaps is not None:
+        design = _legendre_design(s, t)
+        sw = np.sqrt(w / w.sum())
+        poly = np.linalg.lstsq(design * sw[:, None], v * sw, rcond=None)[0]
         gs, gt, gv, gw = fill_gaps(s, t, lambda a, b: _legendre_design(a, b) @ poly, 0.5 * float(np.median(w)))
         s, t, v, w = np.r_[s, gs], np.r_[t, gt], np.r_[v, gv], np.r_[w, gw]
-        design = np.vstack([design, _legendre_design(gs, gt)])
-        sw = np.sqrt(w / w.sum())
+    base = settings or SpectralSettings()
+    spec = SpectralSettings(K, L, base.lam, base.tol, base.max_iter, base.debias)
+    # mirrored copies: the even extension in both chart directions
     eta = np.concatenate([0.5 * np.pi * s, -0.5 * np.pi * s] * 2)
     omega = np.concatenate([np.pi * t, np.pi * t, -np.pi * t, -np.pi * t])
-    # Backfitting towards the joint fit: the polynomial takes what the cosines leave (the
-    # edge slopes, which an even extension would turn into kinks), the cosines the rest.
-    cos = None
-    for _ in range(rounds):
-        residual = v - design @ poly
-        cos = fit_field(eta, omega, np.tile(residual, 4), np.tile(w, 4), spec, warm_start=cos)
-        rest = v - cos.evaluate(0.5 * np.pi * s, np.pi * t)
-        poly = np.linalg.lstsq(design * sw[:, None], rest * sw, rcond=None)[0]
+    cos, poly = fit_field_and_trend(eta, omega, np.tile(v, 4), np.tile(w, 4), spec,
+                                    trend=np.tile(_legendre_design(s, t), (4, 1)))
     return ChartField(poly, cos)

@@ -1,7 +1,12 @@
 """Command line: ``mitralgeom <command> ...`` (also ``python -m MitralGeomLib``).
 
 Exit codes: 0 success, 2 bad input (the message says what to change; for ``batch``, some
-inputs failed), 1 anything else.
+inputs failed), 3 ``analyze`` finished but the model fits the input poorly (its warnings are
+printed and the results written; ``--accept-poor-fit`` makes that 0), 1 anything else.
+
+Every input surface goes through `repair.repair_mesh` first (units, duplicate vertices,
+degenerate / duplicate triangles, fins, orientation, debris, small holes): what it repaired
+is printed, and what it cannot repair safely is refused with exit code 2.
 """
 
 from __future__ import annotations
@@ -17,7 +22,20 @@ from .errors import InputError, MitralGeomError
 
 log = logging.getLogger("MitralGeomLib")
 
-EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT, EXIT_POOR_FIT = 0, 1, 2, 3
+
+#: Progress bars not yet closed: closed before any message is printed, so that an error
+#: never runs on after a bar on the same line.
+_OPEN_BARS: list = []
+
+
+def _close_bars() -> None:
+    while _OPEN_BARS:
+        bar = _OPEN_BARS.pop()
+        try:
+            bar.close()
+        except Exception:  # noqa: BLE001 - a broken terminal must not hide the message
+            pass
 
 
 def _progress_bar(desc: str):
@@ -28,6 +46,7 @@ def _progress_bar(desc: str):
         return lambda fraction, message="": log.info("%3.0f%% %s", 100 * fraction, message)
     bar = tqdm(total=100, desc=desc, unit="%", leave=False, file=sys.stderr,
                bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix}")
+    _OPEN_BARS.append(bar)
 
     def progress(fraction: float, message: str = "") -> None:
         bar.n = round(100 * min(max(fraction, 0.0), 1.0))
@@ -35,6 +54,8 @@ def _progress_bar(desc: str):
         bar.refresh()
         if fraction >= 1.0:
             bar.close()
+            if bar in _OPEN_BARS:
+                _OPEN_BARS.remove(bar)
 
     return progress
 
@@ -55,15 +76,33 @@ def cmd_phantom(args) -> int:
     return EXIT_OK
 
 
-def _run_analysis(meshes, out, settings, overwrite: bool, level=None) -> int:
+def _repaired(meshes: dict, units: str = "mm", check_size: bool = True) -> tuple[dict, dict]:
+    """Every input surface through the one repair stage: ({name: mesh}, {name: report})."""
+    from .repair import repair_mesh
+
+    out, reports = {}, {}
+    for name, mesh in meshes.items():
+        try:
+            out[name], reports[name] = repair_mesh(mesh, units, check_size=check_size)
+        except MitralGeomError as exc:
+            raise type(exc)(f"{name}: {exc}" if len(meshes) > 1 else str(exc)) from exc
+    return out, reports
+
+
+def _run_analysis(meshes, out, settings, overwrite: bool, level=None, repairs=None,
+                  accept_poor_fit: bool = True) -> int:
     from .model import analyze
     from .report import write_report
+    from .repair import describe_repairs
 
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise InputError(f"{str(out)!r} already holds files; choose another folder or add --overwrite.")
 
     progress = _progress_bar("analyze")
-    model = analyze(meshes, settings, progress=progress)
+    try:
+        model = analyze(meshes, settings, progress=progress)
+    finally:
+        _close_bars()
 
     def extra(tmp):
         write_report(model, tmp)
@@ -78,20 +117,45 @@ def _run_analysis(meshes, out, settings, overwrite: bool, level=None) -> int:
     model.save(out, overwrite=overwrite, extra=extra)
     meas = model.measurements()
     print(f"wrote the valve model and report to {out}")
+    for name, rep in (repairs or {}).items():
+        label = "input repair" if len(repairs) == 1 else f"input repair ({name})"
+        print(f"  {label}: {describe_repairs(rep)}")
     for k in ("Annulus circumference (3D)", "AL-PM distance", "A-P distance", "Annulus height", "Mean thickness"):
         if k in meas:
             print(f"  {k:<20} {meas[k]:8.3f} {model.units(k)}")
+    quality = getattr(model, "quality", None)
+    if isinstance(quality, dict) and quality:
+        nested = all(isinstance(v, dict) for v in quality.values())
+        for name, q in (quality.items() if nested else [("", quality)]):
+            label = f"fit quality ({name})" if name else "fit quality"
+            print(f"  {label}: " + ", ".join(f"{k} {_fmt(v)}" for k, v in q.items()))
+    warnings = [str(w) for w in (getattr(model, "warnings", None) or [])]
+    if warnings:
+        for w in warnings:
+            print(f"mitralgeom analyze: warning: {w}", file=sys.stderr)
+        if not accept_poor_fit:
+            print(f"mitralgeom analyze: the model fits the input poorly ({len(warnings)} warning(s) above); the "
+                  f"results are in {out} to look at. Add --accept-poor-fit to accept them (exit code 0).",
+                  file=sys.stderr)
+            return EXIT_POOR_FIT
     return EXIT_OK
+
+
+def _fmt(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
 
 
 def _settings_from_args(args):
     from .model import Settings
 
     s = Settings()
-    for name in ("pose_mode", "K", "L", "lam", "loss", "edge_mm"):
+    for name in ("pose_mode", "K", "L", "lam", "loss", "edge_mm", "leaflet_model"):
         v = getattr(args, name, None)
         if v is not None:
             setattr(s, name, v)
+    s.check_size = not getattr(args, "skip_size_check", False)
     return s
 
 
@@ -155,24 +219,28 @@ def cmd_segment(args) -> int:
 
 
 def cmd_analyze(args) -> int:
-    from .mesh import clean_mesh, read_mesh
+    from .mesh import read_mesh
 
     meshes = {}
+    units = args.units
     if args.mesh and _is_image(args.mesh):
         args.image = args.mesh
         meshes.update(_surfaces_from_image(args))
+        units = "mm"  # surfaces of an image are in mm by the image's spacing
     elif args.mesh:
-        meshes["valve"] = clean_mesh(read_mesh(args.mesh))
+        meshes["valve"] = read_mesh(args.mesh)
     for spec in args.leaflet or []:
         if "=" not in spec:
             raise InputError(f"--leaflet takes NAME=MESH, got {spec!r}.")
         name, path = spec.split("=", 1)
-        meshes[name] = clean_mesh(read_mesh(path))
+        meshes[name] = read_mesh(path)
     if not meshes:
         raise InputError("give a leaflet mesh (MESH) or one or more --leaflet NAME=MESH.")
     if "valve" in meshes and len(meshes) > 1:
         raise InputError("give either one MESH or several --leaflet NAME=MESH, not both.")
-    return _run_analysis(meshes, Path(args.out), _settings_from_args(args), args.overwrite, args.level)
+    meshes, repairs = _repaired(meshes, units, not args.skip_size_check)
+    return _run_analysis(meshes, Path(args.out), _settings_from_args(args), args.overwrite, args.level,
+                         repairs, accept_poor_fit=args.accept_poor_fit)
 
 
 def cmd_demo(args) -> int:
@@ -181,7 +249,7 @@ def cmd_demo(args) -> int:
 
     out = Path(args.out)
     ph = make_phantom()
-    rc = _run_analysis({"valve": ph.mesh}, out, _settings_from_args(args), overwrite=True)
+    rc = _run_analysis({"valve": ph.mesh}, out, _settings_from_args(args), overwrite=True, accept_poor_fit=True)
     mesh = ph.mesh.copy()
     mesh.cell_data["truth_label"] = ph.labels
     write_mesh(mesh, out / "input_phantom.vtp")
@@ -220,10 +288,11 @@ def cmd_average(args) -> int:
     return EXIT_OK
 
 
-def _analyze_one(source: str, out_dir: str, settings_dict: dict) -> dict:
+def _analyze_one(source: str, out_dir: str, settings_dict: dict, units: str = "mm", check_size: bool = True) -> dict:
     """One batch job (runs in a worker process): analyse a mesh and save its result."""
-    from .mesh import clean_mesh, read_mesh
+    from .mesh import read_mesh
     from .model import Settings, analyze
+    from .repair import describe_repairs, repair_mesh
     from .report import write_report
 
     from threadpoolctl import threadpool_limits
@@ -233,10 +302,13 @@ def _analyze_one(source: str, out_dir: str, settings_dict: dict) -> dict:
     # several jobs fighting for the same cores would only slow each other down.
     limits = threadpool_limits(limits=1)
     try:
-        model = analyze({"valve": clean_mesh(read_mesh(source))}, Settings.from_dict(settings_dict))
+        mesh, repair = repair_mesh(read_mesh(source), units, check_size=check_size)
+        model = analyze({"valve": mesh}, Settings.from_dict(settings_dict))
         model.save(out, overwrite=True, extra=lambda tmp: write_report(model, tmp))
         m = model.measurements()
-        return {"input": source, "status": "ok", "result": str(out), "error": "", **m}
+        warnings = [str(w) for w in (getattr(model, "warnings", None) or [])]
+        return {"input": source, "status": "ok", "result": str(out), "error": "",
+                "repair": describe_repairs(repair), "warnings": " | ".join(warnings), **m}
     except MitralGeomError as exc:
         return {"input": source, "status": "failed", "result": "", "error": str(exc)}
     except Exception as exc:  # noqa: BLE001 - one broken input must not stop the others
@@ -259,7 +331,7 @@ def cmd_batch(args) -> int:
         if (dest / "model.json").is_file():
             rows.append({"input": src, "status": "skipped (done)", "result": str(dest), "error": ""})
         else:
-            jobs.append((src, str(dest), settings))
+            jobs.append((src, str(dest), settings, args.units, not args.skip_size_check))
     progress = _progress_bar("batch")
     done = 0
     if args.scheduler:
@@ -282,7 +354,9 @@ def cmd_batch(args) -> int:
                 progress(done / max(len(jobs), 1), Path(rows[-1]["input"]).name)
     progress(1.0, "done")
     rows.sort(key=lambda r: args.inputs.index(r["input"]))
-    keys = ["input", "status", "result", "error"] + sorted({k for r in rows for k in r} - {"input", "status", "result", "error"})
+    first = ["input", "status", "result", "error", "repair", "warnings"]
+    keys = [k for k in first if any(k in r for r in rows) or k in first[:4]] + \
+        sorted({k for r in rows for k in r} - set(first))
     with open(out / "summary.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=keys)
         w.writeheader()
@@ -296,6 +370,8 @@ def cmd_batch(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .model import LEAFLET_MODELS
+
     parser = argparse.ArgumentParser(prog="mitralgeom", description=(
         "Computational anatomy of the mitral valve: superquadric + sparse spectral models, "
         "medial surface and thickness, from a leaflet surface or an image."))
@@ -309,10 +385,20 @@ def build_parser() -> argparse.ArgumentParser:
                        help="superquadric pose: free (default), z-axis, thesis")
         p.add_argument("--loss", choices=["linear", "soft_l1", "huber", "cauchy", "arctan"],
                        help="robust loss for leftover chordae / papillary fragments")
-        p.add_argument("-K", type=int, help="highest mode order in u = 2 eta (default 16)")
-        p.add_argument("-L", type=int, help="highest mode order in omega (default 32)")
+        p.add_argument("-K", type=int, help="highest mode order in u = 2 eta (default 16; over a leaflet chart: "
+                       "what the samples support)")
+        p.add_argument("-L", type=int, help="highest mode order in omega (default 32; see -K)")
+        p.add_argument("--leaflet-model", dest="leaflet_model", choices=list(LEAFLET_MODELS),
+                       help="leaflets given apart: over the shared superquadric (default) or each over a chart "
+                            "of its own (closed and partly open valves)")
         p.add_argument("--lam", type=float, help="LASSO weight in mm (default 1e-4)")
         p.add_argument("--edge-mm", dest="edge_mm", type=float, help="target edge length of output surfaces")
+
+    def add_units_options(p):
+        p.add_argument("--units", choices=["mm", "cm", "m", "um"], default="mm",
+                       help="units of the mesh coordinates, scaled to mm (default mm)")
+        p.add_argument("--skip-size-check", dest="skip_size_check", action="store_true",
+                       help="accept a valve outside 5-200 mm across (otherwise refused as a likely unit mix-up)")
 
     def add_image_options(p):
         g = p.add_argument_group("image input")
@@ -344,6 +430,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace an existing result")
     p.add_argument("--level", type=float,
                    help="also write the surfaces at this level of detail (energy fraction in (0, 1])")
+    add_units_options(p)
+    p.add_argument("--accept-poor-fit", dest="accept_poor_fit", action="store_true",
+                   help="exit 0 even when the model fits the input poorly (its warnings are printed "
+                        "either way; without this the exit code is 3)")
     add_model_options(p)
     p.set_defaults(run=cmd_analyze)
 
@@ -379,6 +469,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="folder for the results and summary.csv")
     p.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
     p.add_argument("--scheduler", help="address of a Dask distributed scheduler to run the jobs on")
+    add_units_options(p)
     add_model_options(p)
     p.set_defaults(run=cmd_batch)
 
@@ -401,8 +492,11 @@ def main(argv=None) -> int:
     try:
         return args.run(args)
     except MitralGeomError as exc:
+        _close_bars()  # the message on a line of its own, not after a progress bar
         print(f"mitralgeom {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    finally:
+        _close_bars()
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -7,6 +7,7 @@ image's origin, spacing and direction cosines exactly as ITK does.
 from __future__ import annotations
 
 import logging
+import os
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +24,11 @@ log = logging.getLogger(__name__)
 CFL_TIME_STEP_3D = 2.0 ** -3
 
 
+#: Largest volume `read_image` reads, in bytes of voxel data (a header asking for more is
+#: refused before anything is allocated).
+MAX_IMAGE_BYTES = 16 * 1024 ** 3
+
+
 def read_image(path, spacing=None):
     """Read any volume SimpleITK reads (NRRD, NIfTI, MHA, TIFF, ...; a folder = a DICOM
     series, or a stack of 2-D TIFF/PNG slices in name order).
@@ -31,38 +37,158 @@ def read_image(path, spacing=None):
     ----------
     spacing : (3,) mm, optional
         Voxel spacing to set, for formats that do not store it (TIFF stacks).
+
+    Raises
+    ------
+    InputError
+        Missing, unreadable, corrupt or truncated file; not a 3-D scalar volume; a volume
+        larger than `MAX_IMAGE_BYTES`; non-positive or non-finite spacing, origin or
+        direction; NaN or infinite voxel values.
     """
     import SimpleITK as sitk
 
     path = Path(path)
     if not path.exists():
         raise InputError(f"image {str(path)!r} does not exist; check the path.")
+    if path.is_file() and path.stat().st_size == 0:
+        raise InputError(f"image {str(path)!r} is empty (0 bytes); export it again.")
     try:
-        slices = sorted(p for p in path.iterdir() if p.suffix.lower() in (".tif", ".tiff", ".png")) if path.is_dir() else []
-        if slices:
-            image = sitk.ReadImage([str(p) for p in slices])
-        elif path.is_dir():
-            files = sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(path))
-            if not files:
-                raise InputError(f"no DICOM series found in folder {str(path)!r}.")
-            reader = sitk.ImageSeriesReader()
-            reader.SetFileNames(files)
-            image = reader.Execute()
-        else:
-            image = sitk.ReadImage(str(path))
-    except RuntimeError as exc:
-        raise InputError(f"could not read {str(path)!r} as an image: {str(exc).strip().splitlines()[-1]}") from exc
+        with _quiet_itk():
+            slices = sorted(p for p in path.iterdir() if p.suffix.lower() in (".tif", ".tiff", ".png")) \
+                if path.is_dir() else []
+            if slices:
+                image = sitk.ReadImage([str(p) for p in slices])
+            elif path.is_dir():
+                files = sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(path))
+                if not files:
+                    raise InputError(f"no DICOM series found in folder {str(path)!r}.")
+                reader = sitk.ImageSeriesReader()
+                reader.SetFileNames(files)
+                image = reader.Execute()
+            else:
+                _check_image_header(path)
+                image = sitk.ReadImage(str(path))
+    except InputError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - ITK's readers raise RuntimeError, and worse on corrupt files
+        lines = [ln.strip() for ln in str(exc).strip().splitlines() if ln.strip()]
+        raise InputError(f"could not read {str(path)!r} as an image ({lines[-1][:300] if lines else type(exc).__name__}); "
+                         "the file is corrupt, truncated or of another format: export it again.") from exc
+    _check_image(image, path)
+    if spacing is not None:
+        try:
+            spacing = tuple(float(v) for v in spacing)
+        except (TypeError, ValueError):
+            spacing = ()
+        if len(spacing) != 3 or not np.all(np.isfinite(spacing)) or min(spacing) <= 0:
+            raise InputError(f"spacing must be three positive numbers (mm), got {spacing}.")
+        image.SetSpacing(spacing)
+    return image
+
+
+class _quiet_itk:
+    """ITK's warnings off while reading, and what its file readers print straight to the
+    console (MetaImage, NIfTI) kept out of it: the error comes back as an exception."""
+
+    def __enter__(self):
+        import sys
+        import tempfile
+
+        import SimpleITK as sitk
+
+        self.shown = sitk.ProcessObject.GetGlobalWarningDisplay()
+        sitk.ProcessObject.SetGlobalWarningDisplay(False)
+        self.saved = []
+        self.sink = None
+        try:
+            for stream in (sys.stdout, sys.stderr):
+                stream.flush()
+            self.sink = tempfile.TemporaryFile()
+            for fd in (1, 2):
+                self.saved.append((fd, os.dup(fd)))
+                os.dup2(self.sink.fileno(), fd)
+        except (OSError, ValueError, AttributeError):  # no real console (e.g. a GUI): nothing to hide
+            self._restore()
+        return self
+
+    def _restore(self):
+        for fd, copy in self.saved:
+            os.dup2(copy, fd)
+            os.close(copy)
+        self.saved = []
+
+    def __exit__(self, *exc):
+        import SimpleITK as sitk
+
+        self._restore()
+        if getattr(self, "sink", None) is not None:
+            self.sink.close()
+        sitk.ProcessObject.SetGlobalWarningDisplay(self.shown)
+        return False
+
+
+def _check_image_header(path: Path) -> None:
+    """Refuse, from the header alone, a volume too large to hold (a corrupt size field)."""
+    import SimpleITK as sitk
+
+    info = sitk.ImageFileReader()
+    info.SetFileName(str(path))
+    info.ReadImageInformation()
+    size = [int(v) for v in info.GetSize()]
+    n_bytes = float(np.prod(np.array(size, float))) * max(1, info.GetNumberOfComponents()) * \
+        np.dtype(_PIXEL_BYTES.get(info.GetPixelID(), np.float64)).itemsize
+    if any(v <= 0 for v in size) or n_bytes > MAX_IMAGE_BYTES:
+        raise InputError(f"{str(path)!r} declares a volume of {' x '.join(map(str, size))} voxels "
+                         f"({n_bytes / 1024 ** 3:.3g} GiB), more than the {MAX_IMAGE_BYTES / 1024 ** 3:g} GiB read at "
+                         "most; the header is corrupt, or crop / downsample the volume first.")
+
+
+def _pixel_bytes():
+    import SimpleITK as sitk
+
+    table = {"sitkUInt8": np.uint8, "sitkInt8": np.int8, "sitkUInt16": np.uint16, "sitkInt16": np.int16,
+             "sitkUInt32": np.uint32, "sitkInt32": np.int32, "sitkUInt64": np.uint64, "sitkInt64": np.int64,
+             "sitkFloat32": np.float32, "sitkFloat64": np.float64}
+    return {getattr(sitk, k): v for k, v in table.items() if hasattr(sitk, k)}
+
+
+class _LazyPixelBytes(dict):
+    def get(self, key, default=None):
+        if not self:
+            self.update(_pixel_bytes())
+        return super().get(key, default)
+
+
+_PIXEL_BYTES = _LazyPixelBytes()
+
+
+def _check_image(image, path: Path) -> None:
+    """A 3-D scalar volume with a usable geometry and finite voxel values."""
     if image.GetDimension() != 3:
         raise InputError(f"{str(path)!r} is a {image.GetDimension()}-D image; a 3-D volume is needed.")
     if image.GetNumberOfComponentsPerPixel() != 1:
         raise InputError(f"{str(path)!r} has {image.GetNumberOfComponentsPerPixel()} components per voxel; "
                          "give a scalar (grey-level or label) volume.")
-    if spacing is not None:
-        spacing = tuple(float(v) for v in spacing)
-        if len(spacing) != 3 or min(spacing) <= 0:
-            raise InputError(f"spacing must be three positive numbers (mm), got {spacing}.")
-        image.SetSpacing(spacing)
-    return image
+    spacing = np.array(image.GetSpacing(), float)
+    origin = np.array(image.GetOrigin(), float)
+    direction = np.array(image.GetDirection(), float).reshape(3, 3)
+    if not np.all(np.isfinite(spacing)) or np.any(spacing <= 0):
+        raise InputError(f"{str(path)!r} has voxel spacing {spacing.tolist()}; spacings must be positive "
+                         "(mm): fix the header, or pass the spacing (--spacing x,y,z).")
+    if not np.all(np.isfinite(origin)) or not np.all(np.isfinite(direction)) or \
+            abs(np.linalg.det(direction)) < 1e-6:
+        raise InputError(f"{str(path)!r} has an unusable geometry (origin {origin.tolist()}, direction "
+                         f"{direction.round(3).tolist()}); fix the image header.")
+    import SimpleITK as sitk
+
+    view = sitk.GetArrayViewFromImage(image)
+    if np.issubdtype(view.dtype, np.floating):
+        bad = 0
+        for z in range(0, view.shape[0], 16):  # slab by slab: no whole-volume temporary
+            bad += int(np.count_nonzero(~np.isfinite(view[z:z + 16])))
+        if bad:
+            raise InputError(f"{str(path)!r} has {bad} NaN or infinite voxel value(s); replace them (e.g. by 0 in "
+                             "Slicer's Simple Filters or numpy.nan_to_num) before segmenting.")
 
 
 @dataclass

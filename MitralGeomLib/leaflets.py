@@ -326,19 +326,26 @@ def split_rims(curves: dict, axis: np.ndarray, tolerance_mm: float, bins: int = 
     return arcs, centre, axis, ring
 
 
-def _valve_axis(sides: dict) -> np.ndarray:
-    """Unit valve axis (sign not yet known) from the leaflets' side vector areas, with each
-    leaflet's + side flipped so that they add up (the atrial sides all face the atrium)."""
+def _valve_axis(sides: dict, rims: np.ndarray) -> np.ndarray:
+    """Unit valve axis (sign not yet known) from the leaflets' side vector areas.
+
+    The atrial sides of all leaflets together span the annulus, so their vector areas add
+    up along the axis, while the parts that face each other across the coaptation cancel.
+    Which of each leaflet's two sides is atrial is not known yet: of the sign choices, the
+    one whose sum lies closest to the normal of the rims' best-fit plane (annulus and free
+    edges: a flat ring with the free edges hanging below it) is taken.
+    """
     vecs = [s.vector_area(ATRIAL) for s in sides.values()]
-    best, best_norm = None, -1.0
-    n = len(vecs)
-    for mask in range(2 ** (n - 1)):
+    _, normal = best_fit_plane(rims)
+    best, best_cos = None, -1.0
+    for mask in range(2 ** (len(vecs) - 1)):
         total = sum(v * (-1.0 if (mask >> i) & 1 else 1.0) for i, v in enumerate(vecs))
-        if np.linalg.norm(total) > best_norm:
-            best, best_norm = total, float(np.linalg.norm(total))
-    if best_norm <= 0:
+        size = float(np.linalg.norm(total))
+        if size > 0 and abs(total @ normal) / size > best_cos:
+            best, best_cos = total / size, abs(total @ normal) / size
+    if best is None:
         raise MeshError("the leaflets' sides have no common direction: they cannot be placed as one valve.")
-    return best / best_norm
+    return best
 
 
 def analyze_leaflets(meshes: dict, settings, report=None, stage_reports: dict | None = None) -> tuple[dict, dict]:
@@ -362,7 +369,7 @@ def analyze_leaflets(meshes: dict, settings, report=None, stage_reports: dict | 
         stage_reports[f"sides/{name}"] = sides[name].report
     report(0.15, "rims")
     curves = {name: _rim_curve(s) for name, s in sides.items()}
-    axis = _valve_axis(sides)
+    axis = _valve_axis(sides, np.vstack(list(curves.values())))
     if settings.atrial_direction is not None:
         given = np.asarray(settings.atrial_direction, float)
         axis = axis if axis @ given >= 0 else -axis
@@ -396,14 +403,48 @@ def analyze_leaflets(meshes: dict, settings, report=None, stage_reports: dict | 
     return leaflets, valve
 
 
-def _chart_of_side(side: Mesh, annulus: np.ndarray, free: np.ndarray, reach_mm: float):
+def _arclength(c: np.ndarray) -> np.ndarray:
+    return np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(c, axis=0), axis=1))]
+
+
+def commissural_corners(free: np.ndarray, window_mm: float = 1.5, min_turn_deg: float = 50.0,
+                        reach: float = 0.35) -> tuple[int, int]:
+    """Where a leaflet's rim, after the annulus, turns from its commissural edges onto the
+    free edge proper: the sharpest turn within the first and last ``reach`` of the arc
+    (indices into ``free``; 0 / len-1 when the rim turns less than ``min_turn_deg``,
+    i.e. there is no commissural edge to speak of)."""
+    d = _arclength(free)
+    total = d[-1]
+    if total <= 4 * window_mm:
+        return 0, len(free) - 1
+    prev = np.searchsorted(d, d - window_mm).clip(0, len(free) - 1)
+    nxt = np.searchsorted(d, d + window_mm).clip(0, len(free) - 1)
+    a = free - free[prev]
+    b = free[nxt] - free
+    cos = np.einsum("ij,ij->i", a, b) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-12)
+    turn = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    turn[(d < window_mm) | (d > total - window_mm)] = 0.0
+
+    def sharpest(sel, default):
+        idx = np.flatnonzero(sel)
+        if len(idx) == 0:
+            return default
+        k = idx[np.argmax(turn[idx])]
+        return int(k) if turn[k] >= min_turn_deg else default
+
+    return sharpest(d <= reach * total, 0), sharpest(d >= (1 - reach) * total, len(free) - 1)
+
+
+def _chart_of_side(side: Mesh, annulus: np.ndarray, free: np.ndarray, reach_mm: float, corners=None):
     """(s, t) of every vertex of one side; its boundary goes onto the square's edges.
 
-    Every boundary vertex within ``reach_mm`` of the rim (the side's edge may touch itself
-    at a vertex, so it need not chain into one loop) takes the (s, t) of its nearest rim
-    point: s = 0 on the annulus arc, 1 on the free edge, t the arc's own arc-length
-    fraction from the first commissure. Along the smooth rim these values run monotonically,
-    so the boundary map goes round the square once and the harmonic chart is one-to-one
+    The rim is four arcs: the annulus (s = 0), the commissural edge at the first
+    commissure (t = 0), the free edge proper (s = 1) and the other commissural edge
+    (t = 1), split at ``corners`` (indices into ``free``, `commissural_corners`). Every
+    boundary vertex within ``reach_mm`` of the rim (the side's edge may touch itself at a
+    vertex, so it need not chain into one loop) takes the coordinates of its nearest rim
+    point, by arc length along its arc. Along the smooth rim these run monotonically, so
+    the boundary goes round the square once and the harmonic chart is one-to-one
     (boundary loops far from the rim are holes and stay free).
     """
     he = side.half_edges()
@@ -411,13 +452,21 @@ def _chart_of_side(side: Mesh, annulus: np.ndarray, free: np.ndarray, reach_mm: 
     if len(boundary) == 0:
         raise MeshError("a leaflet side has no boundary: its two sides were not told apart.")
 
-    def arclen(c):
-        d = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(c, axis=0), axis=1))]
+    def frac(c):
+        d = _arclength(c)
         return d / max(d[-1], 1e-12)
 
-    rim = np.vstack([annulus, free])
-    rim_s = np.r_[np.zeros(len(annulus)), np.ones(len(free))]
-    rim_t = np.r_[arclen(annulus), arclen(free)]
+    i1, i2 = corners if corners is not None else (0, len(free) - 1)
+    edge1, proper, edge2 = free[:i1 + 1], free[i1:i2 + 1], free[i2:]
+    pieces = [(annulus, np.zeros(len(annulus)), frac(annulus)),
+              (proper, np.ones(len(proper)), frac(proper))]
+    if len(edge1) > 1:
+        pieces.append((edge1, frac(edge1), np.zeros(len(edge1))))
+    if len(edge2) > 1:
+        pieces.append((edge2, 1.0 - frac(edge2), np.ones(len(edge2))))
+    rim = np.vstack([p for p, _, _ in pieces])
+    rim_s = np.concatenate([s for _, s, _ in pieces])
+    rim_t = np.concatenate([t for _, _, t in pieces])
     dist, nearest = cKDTree(rim).query(side.points[boundary])
     fixed = boundary[dist <= reach_mm]
     nearest = nearest[dist <= reach_mm]
@@ -442,19 +491,29 @@ def _gap_samples(s, t, predict, weight, grid: int = 48):
 
 def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings, stage_reports) -> ChartLeaflet:
     annulus, free = arcs
-    atrial, _ = sides.side(ATRIAL)
+    atrial_full, _ = sides.side(ATRIAL)
     ventricular, _ = sides.side(VENTRICULAR)
+    # The chart covers the atrial side less a band along the rim: there the two sides
+    # curl round into the rounded edge and no longer pair across the leaflet, so the
+    # model's surfaces stop where its samples stop instead of extrapolating (the rims
+    # themselves are the annulus / free-edge curves).
     band = max(settings.rim_band_mm, 1.0 * sides.thickness_mm)
-    uv, _ = _chart_of_side(atrial, annulus, free, 2.0 * band)
+    away = cKDTree(np.vstack([annulus, free])).query(atrial_full.points)[0] > band
+    inner = np.all(away[atrial_full.faces], axis=1)
+    if inner.sum() < 32:
+        raise MeshError(f"leaflet {name!r} has almost nothing more than {band:.2f} mm from its rim; "
+                        "give a finer mesh.")
+    atrial, _ = atrial_full.submesh(inner)
+    comp = atrial.face_components()
+    atrial, _ = atrial.submesh(comp == np.argmax(np.bincount(comp, weights=atrial.face_areas())))
+    f = atrial.faces
+    edge = float(np.linalg.norm(atrial.points[f[:, 1]] - atrial.points[f[:, 0]], axis=1).mean())
+    corners = commissural_corners(free, window_mm=max(1.5, 2.0 * band))
+    uv, _ = _chart_of_side(atrial, annulus, free, band + 4.0 * edge, corners)
     areas = atrial.face_areas()
-    # the chart's own check, inside its edges (the fixed rim vertices may step back a
-    # little along the rim where it was traced across triangles)
-    inside = np.all((uv[atrial.faces] > 0.02) & (uv[atrial.faces] < 0.98), axis=(1, 2))
-    folded = folded_fraction(atrial.faces[inside], uv, areas[inside])
-    # medial samples: atrial vertices away from the rim, paired with the ventricular side
-    rim_all = np.vstack([annulus, free])
-    away = cKDTree(rim_all).query(atrial.points)[0] > band
-    idx = np.flatnonzero(away)
+    folded = folded_fraction(atrial.faces, uv, areas)
+    # medial samples: atrial vertices paired with the ventricular side
+    idx = np.arange(atrial.n_points)
     rng = np.random.default_rng(settings.seed)
     max_samples = 40000
     if len(idx) > max_samples:
@@ -483,17 +542,58 @@ def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings, sta
     medial = {k: fit_chart_field(s_, t_, local[:, j], weights, K, L, spec, _gap_samples)
               for j, k in enumerate(MEDIAL)}
     thickness = fit_chart_field(s_, t_, thick, weights, K, L, spec, _gap_samples)
-    leaf = ChartLeaflet(name, medial, thickness, axes, 1.0, annulus, free, np.stack([annulus[0], annulus[-1]]))
+    leaf = ChartLeaflet(name, medial, thickness, axes, 1.0, annulus, free[corners[0]:corners[1] + 1],
+                        np.stack([annulus[0], annulus[-1]]))
     # orient the medial normal towards the atrial side
-    m, n, _ = leaf.mid_sheet(s_[:2000], t_[:2000])
-    if np.mean(np.einsum("ij,ij->i", p[:2000] - m, n)) < 0:
+    m, n, _ = leaf.mid_sheet(s_, t_)
+    if np.mean(np.einsum("ij,ij->i", p - m, n)) < 0:
         leaf.normal_sign = -1.0
+        n = -n
+    # Thickness, second pass: each side's offset from the smooth mid-sheet along its
+    # normal, fitted on its own. A closest-point distance between two rough (noisy,
+    # voxel-stepped) sides picks the nearest bump and so runs thin; offsets along a
+    # smooth normal average the roughness out.
+    offset_a = np.einsum("ij,ij->i", p - m, n)
+    v_idx = np.arange(ventricular.n_points)
+    if len(v_idx) > max_samples:
+        v_idx = np.sort(rng.choice(v_idx, max_samples, replace=False))
+    vp = ventricular.points[v_idx]
+    foot = SurfaceLocator(atrial).query(vp)
+    v_uv = np.einsum("ij,ijk->ik", foot.barycentric, uv[atrial.faces[foot.face]])
+    inside = (foot.distance < 1.5 * np.median(thick)) & np.all((v_uv > 0) & (v_uv < 1), axis=1)
+    if inside.sum() >= 64:
+        mv, nv, _ = leaf.mid_sheet(v_uv[inside, 0], v_uv[inside, 1])
+        offset_v = np.einsum("ij,ij->i", vp[inside] - mv, nv)
+        v_weights = ventricular.vertex_areas()[v_idx][inside]
+        atrial_offset = fit_chart_field(s_, t_, offset_a, weights, K, L, spec, _gap_samples)
+        ventricular_offset = fit_chart_field(v_uv[inside, 0], v_uv[inside, 1], offset_v, v_weights, K, L, spec,
+                                             _gap_samples)
+        leaf.thickness = atrial_offset - ventricular_offset
+    # The rims were traced on the tip of the rounded edge; the leaflet's edge proper, where
+    # its mid-sheet ends, lies half a thickness inside it.
+    leaf.annulus_curve = smooth_arc(_mid_sheet_edge(leaf, leaf.annulus_curve), 0.75)
+    leaf.free_edge_curve = smooth_arc(_mid_sheet_edge(leaf, leaf.free_edge_curve), 0.75)
+    leaf.commissures = np.stack([leaf.annulus_curve[0], leaf.annulus_curve[-1]])
     leaf.partition = sides
     leaf.report = {"orders": [int(K), int(L)], "samples": int(len(idx)), "chart_folded_fraction": folded,
-                   "rim_band_mm": band}
+                   "rim_band_mm": band, "commissural_edges_mm": [float(_arclength(free[:corners[0] + 1])[-1]),
+                                                                 float(_arclength(free[corners[1]:])[-1])]}
     stage_reports[f"chart/{name}"] = leaf.report
     leaf.quality = leaflet_quality(leaf, sides.mesh, folded, settings)
     return leaf
+
+
+def _mid_sheet_edge(leaf: ChartLeaflet, tips: np.ndarray, n: int = 60) -> np.ndarray:
+    """Rim tip points moved half the local thickness back into the sheet: from each tip
+    towards the nearest point of the model's mid-sheet, in the sheet's tangent plane."""
+    g = np.linspace(0, 1, n)
+    S, T = np.meshgrid(g, g, indexing="ij")
+    m, normal, thick = leaf.mid_sheet(S.ravel(), T.ravel())
+    _, j = cKDTree(m).query(tips)
+    inward = m[j] - tips
+    inward -= np.einsum("ij,ij->i", inward, normal[j])[:, None] * normal[j]
+    inward /= np.maximum(np.linalg.norm(inward, axis=1, keepdims=True), 1e-12)
+    return tips + 0.5 * np.maximum(thick[j], 0.0)[:, None] * inward
 
 
 def _ray_thickness(mesh: Mesh, points, normals, reach):
@@ -526,13 +626,7 @@ def leaflet_quality(leaf: ChartLeaflet, mesh: Mesh, folded: float, settings, n_c
     """Self-check of one leaflet's model against its input surface (mm)."""
     surf = leaf.surfaces(None, 40, 80)
     locator = SurfaceLocator(mesh)
-    inner = []
-    for side in ("atrial", "ventricular"):
-        sm = surf[side]
-        sel = (sm.point_data["s"] > 0.03) & (sm.point_data["s"] < 0.97) & \
-              (sm.point_data["t"] > 0.03) & (sm.point_data["t"] < 0.97)
-        inner.append(locator.query(sm.points[sel]).distance)
-    d = np.concatenate(inner)
+    d = np.concatenate([locator.query(surf[side].points).distance for side in ("atrial", "ventricular")])
     rng = np.random.default_rng(0)
     s = rng.uniform(0.1, 0.9, n_check)
     t = rng.uniform(0.1, 0.9, n_check)

@@ -44,8 +44,8 @@ class HalfEdges:
     @classmethod
     def of(cls, faces: np.ndarray, n_points: int) -> "HalfEdges":
         directed = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-        und = np.sort(directed, axis=1)
-        key = und[:, 0] * np.int64(max(n_points, 1)) + und[:, 1]
+        key = np.minimum(directed[:, 0], directed[:, 1]) * np.int64(max(n_points, 1)) + \
+            np.maximum(directed[:, 0], directed[:, 1])  # the undirected edge (a row sort is 6x slower)
         order = np.argsort(key, kind="stable")
         ks = key[order]
         same = np.flatnonzero(ks[1:] == ks[:-1])
@@ -517,23 +517,130 @@ def _check_extension(path: Path) -> str:
     return ext
 
 
+#: Environment variable: "1" reads mesh files in this process (no isolating child process).
+READ_IN_PROCESS_ENV = "MITRALGEOM_READ_IN_PROCESS"
+
+
 def read_mesh(path) -> Mesh:
     """Read a triangle surface from .vtk, .vtp, .stl, .ply or .obj.
 
     Legacy .vtk files whose header says ``SPACE=RAS`` are converted to LPS.
+
+    VTK's readers can crash (segmentation fault) or try to allocate without bound on a
+    corrupt or truncated file; where the platform can fork, the file is parsed in a child
+    process with a memory and time budget, so such a file gives a `MeshError` too (set
+    ``MITRALGEOM_READ_IN_PROCESS=1`` to read in this process).
 
     Raises
     ------
     InputError
         Missing file or unknown extension.
     MeshError
-        The file holds no triangles or has non-finite coordinates.
+        The file is empty, corrupt or truncated, holds no triangles, has triangle indices
+        out of range, or non-finite coordinates.
     """
     path = Path(path)
     ext = _check_extension(path)
     if not path.is_file():
         raise InputError(f"mesh file {str(path)!r} does not exist; check the path.")
+    size = path.stat().st_size
+    if size == 0:
+        raise MeshError(f"{str(path)!r} is empty (0 bytes): it holds no triangles; export the surface again.")
+    if _can_fork():
+        kind, payload, messages = _read_in_child(path, ext, size)
+    else:
+        kind, payload, messages = _read_guarded(path, ext)
+    if kind == "error":
+        raise MeshError(payload)
+    points, faces, point_data, cell_data, header = payload
+    mesh = Mesh(points, faces, point_data, cell_data)
+    if mesh.n_points == 0 or mesh.n_faces == 0:
+        reason = f" (the reader said: {messages})" if messages else ""
+        raise MeshError(f"{str(path)!r} holds no triangles: empty, unreadable or not a {ext} surface file"
+                        f"{reason}; export the surface again or check that it is a surface mesh."
+                        + _format_hint(path, ext))
+    if mesh.faces.min() < 0 or mesh.faces.max() >= mesh.n_points:
+        raise MeshError(f"{str(path)!r} is corrupt: triangle vertex indices range over [{mesh.faces.min()}, "
+                        f"{mesh.faces.max()}] but it has {mesh.n_points} points; export the surface again.")
+    if ext == ".vtk" and "SPACE=RAS" in (header or "").upper():
+        mesh.points[:, :2] *= -1.0
+    bad = ~np.isfinite(mesh.points).all(axis=1)
+    if bad.any():
+        raise MeshError(f"{str(path)!r} has {bad.sum()} point(s) with NaN or infinite "
+                        "coordinates; repair the file before analysis.")
+    return mesh
+
+
+def _can_fork() -> bool:
+    import sys
+
+    return (hasattr(os, "fork") and os.environ.get(READ_IN_PROCESS_ENV) != "1"
+            and "slicer" not in sys.modules)  # never fork Slicer's GUI process
+
+
+def _vtk_messages(text: str) -> str:
+    """The gist of VTK's error output: its "vtkSomething (0x...): message" lines, printable."""
+    import re
+
+    text = re.sub(r"\x1b\[[0-9;]*m", "", text or "")
+    found = []
+    for m in re.findall(r"vtk\w+ \(0x[0-9a-fA-F]+\): ([^\n]+)", text):
+        m = "".join(ch if ch.isascii() and ch.isprintable() else "?" for ch in m).strip()
+        if m and not m.startswith("Algorithm ") and m not in found:
+            found.append(m[:120])
+    return "; ".join(found[:2])
+
+
+def _sniff_format(path: Path) -> str | None:
+    """What the file's first bytes say it is: a mesh extension, "image", or None."""
+    import re
+
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(512)
+        size = path.stat().st_size
+    except OSError:
+        return None
+    if head.startswith(b"# vtk DataFile"):
+        return ".vtk"
+    if head.lstrip().startswith((b"<?xml", b"<VTKFile")):
+        return ".vtp" if b"PolyData" in head else None
+    if head.startswith(b"ply"):
+        return ".ply"
+    if head.startswith((b"NRRD", b"ObjectType")) or head[:2] == b"\x1f\x8b" or head[344:348] in (b"n+1\0", b"ni1\0"):
+        return "image"
+    if len(head) >= 84 and size == 84 + 50 * int.from_bytes(head[80:84], "little"):
+        return ".stl"
+    if head.startswith(b"solid") and b"facet" in head:
+        return ".stl"
+    if re.search(rb"^v\s+[-+0-9.eE]+\s", head, re.M):
+        return ".obj"
+    return None
+
+
+def _format_hint(path: Path, ext: str) -> str:
+    seen = _sniff_format(path)
+    if seen == "image":
+        return " It looks like an image (a volume or label map): give it as an image to segment."
+    if seen and seen != ext:
+        return f" It looks like a {seen} file: rename it to {path.with_suffix(seen).name}."
+    return ""
+
+
+def _read_guarded(path: Path, ext: str, quiet: bool = True):
+    """Read with VTK in this process: ("ok", arrays, "") or ("error", message, "")."""
+    try:
+        return _read_with_vtk(path, ext, quiet)
+    except MeshError as exc:
+        return "error", str(exc), ""
+    except Exception as exc:  # noqa: BLE001 - whatever a corrupt file makes the reader do
+        return "error", (f"{str(path)!r} could not be read as a {ext} surface ({type(exc).__name__}: {exc}); "
+                         "the file is corrupt or of another format: export the surface again."), ""
+
+
+def _read_with_vtk(path: Path, ext: str, quiet: bool = True):
     from vtkmodules import vtkIOGeometry, vtkIOLegacy, vtkIOPLY, vtkIOXML
+    from vtkmodules.vtkCommonCore import vtkObject
 
     reader = {
         ".vtk": vtkIOLegacy.vtkPolyDataReader,
@@ -547,21 +654,97 @@ def read_mesh(path) -> Mesh:
         reader.ReadAllScalarsOn()
         reader.ReadAllVectorsOn()
         reader.ReadAllFieldsOn()
-    reader.Update()
+    shown = vtkObject.GetGlobalWarningDisplay()
+    if quiet:
+        vtkObject.GlobalWarningDisplayOff()  # VTK's reports of a failure: the error says it
+    try:
+        reader.Update()
+    finally:
+        vtkObject.SetGlobalWarningDisplay(shown)
     poly = reader.GetOutput()
+    header = (reader.GetHeader() or "") if ext == ".vtk" else ""
     if poly is None or poly.GetNumberOfPoints() == 0 or poly.GetNumberOfPolys() + poly.GetNumberOfStrips() == 0:
-        raise MeshError(f"{str(path)!r} holds no triangles (empty or unreadable); export the "
-                        "surface again or check that it is a surface mesh.")
+        return "ok", (np.zeros((0, 3)), np.zeros((0, 3), np.int64), {}, {}, header), ""
+    n_points = poly.GetNumberOfPoints()
+    polys = poly.GetPolys()
+    if polys.GetNumberOfCells():  # indices out of range crash the triangulation: check first
+        from vtkmodules.util import numpy_support as ns
+
+        conn = ns.vtk_to_numpy(polys.GetConnectivityArray())
+        if len(conn) and (conn.min() < 0 or conn.max() >= n_points):
+            raise MeshError(f"{str(path)!r} is corrupt: polygon vertex indices range over [{conn.min()}, "
+                            f"{conn.max()}] but it has {n_points} points; export the surface again.")
     mesh = from_vtk(poly)
-    if ext == ".vtk":
-        header = (reader.GetHeader() or "").upper()
-        if "SPACE=RAS" in header:
-            mesh.points[:, :2] *= -1.0
-    bad = ~np.isfinite(mesh.points).all(axis=1)
-    if bad.any():
-        raise MeshError(f"{str(path)!r} has {bad.sum()} point(s) with NaN or infinite "
-                        "coordinates; repair the file before analysis.")
-    return mesh
+    return "ok", (mesh.points, mesh.faces, mesh.point_data, mesh.cell_data, header), ""
+
+
+def _read_in_child(path: Path, ext: str, size: int):
+    """`_read_guarded` in a forked child with a memory and time budget; a crash of the
+    reader there becomes an error message here."""
+    import pickle
+    import select
+    import signal
+    import tempfile
+    import time
+
+    budget = 2 * 1024 ** 3 + 64 * size  # bytes of address space the reader may add
+    timeout = 120.0 + 10.0 * size / 1e6
+    r, w = os.pipe()
+    err = tempfile.TemporaryFile()
+    pid = os.fork()
+    if pid == 0:  # child: read, send the arrays, exit without running any cleanup
+        try:
+            import faulthandler
+
+            faulthandler.disable()  # a crash here is expected and reported by the parent
+            os.close(r)
+            os.dup2(err.fileno(), 1)
+            os.dup2(err.fileno(), 2)
+            try:
+                import resource
+
+                with open("/proc/self/statm") as fh:
+                    vsz = int(fh.read().split()[0]) * resource.getpagesize()
+                resource.setrlimit(resource.RLIMIT_AS, (vsz + budget, resource.getrlimit(resource.RLIMIT_AS)[1]))
+            except (ImportError, OSError, ValueError):
+                pass
+            data = pickle.dumps(_read_guarded(path, ext, quiet=False), protocol=pickle.HIGHEST_PROTOCOL)
+            with os.fdopen(w, "wb") as fh:
+                fh.write(data)
+        finally:
+            os._exit(0)
+    os.close(w)
+    chunks = []
+    deadline = time.monotonic() + timeout
+    timed_out = False
+    with os.fdopen(r, "rb", buffering=0) as fh:
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([fh], [], [], left)[0]:
+                timed_out = True
+                os.kill(pid, signal.SIGKILL)
+                break
+            chunk = fh.read(1 << 20)
+            if not chunk:
+                break
+            chunks.append(chunk)
+    _, status = os.waitpid(pid, 0)
+    err.seek(0)
+    messages = _vtk_messages(err.read().decode("utf-8", "replace"))
+    err.close()
+    said = f" (the reader said: {messages})" if messages else ""
+    if timed_out:
+        return "error", (f"reading {str(path)!r} took longer than {timeout:.0f} s and was stopped{said}; the file "
+                         "is corrupt or far larger than a valve surface: export it again."), ""
+    if os.WIFSIGNALED(status) or not chunks:
+        what = f"signal {os.WTERMSIG(status)}" if os.WIFSIGNALED(status) else "no result"
+        return "error", (f"{str(path)!r} is corrupt or truncated: VTK's {ext} reader failed on it ({what}, e.g. "
+                         f"a crash or running out of memory){said}; export the surface again."), ""
+    try:
+        kind, payload, child_messages = pickle.loads(b"".join(chunks))
+    except Exception:  # noqa: BLE001 - a child killed while writing
+        return "error", f"{str(path)!r} could not be read (the reader stopped while sending it){said}.", ""
+    return kind, payload, child_messages or messages
 
 
 def write_mesh(mesh: Mesh, path) -> Path:

@@ -13,7 +13,7 @@ import logging
 import os
 import shutil
 import tempfile
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -26,12 +26,17 @@ from .measures import (LEAFLET_AREA, UNITS, annulus_landmarks, join_arcs, partit
                        ring_measurements, ring_valve_frame)
 from .mesh import Mesh, join_meshes
 from .partition import Partition, partition
+from .repair import repair_mesh
 from .reconstruct import band_solid, counts_for_edge, side_surface
 from .spectral import (Boundary, SpectralField, SpectralSettings, deviation_samples, fit_field,
                        leaflet_omega_range)
 from .superquadric import FitReport, Superquadric, fit
 
 log = logging.getLogger(__name__)
+
+
+#: How leaflets given apart are modelled (`Settings.leaflet_model`).
+LEAFLET_MODELS = ("superquadric", "chart")
 
 
 @dataclass
@@ -56,6 +61,9 @@ class Settings:
     where its self-check says so).
     Surfaces: n_s x n_omega grid, or edge_mm (target edge length) when given.
     single_sheet_thickness_mm: thickness given to a single-sheet (mid-surface) input.
+    units: of the input coordinates ("mm", "cm", "m", "um"), scaled to mm by the input
+    repair (`repair.repair_mesh`), which every analysis runs first; check_size: refuse a
+    valve outside 5-200 mm across there (a likely unit mix-up).
     """
 
     pose_mode: str = "free"
@@ -80,6 +88,8 @@ class Settings:
     edge_mm: float | None = None
     single_sheet_thickness_mm: float | None = None
     leaflet_model: str = "superquadric"
+    units: str = "mm"
+    check_size: bool = True
     seed: int = 0
 
     def orders(self) -> tuple[int, int]:
@@ -503,11 +513,14 @@ def analyze(mesh, settings: Settings | None = None, progress=None, point_data_at
     meshes = dict(mesh) if isinstance(mesh, dict) else {"valve": mesh}
     if not meshes:
         raise InputError("no leaflet mesh given.")
+    stage_reports: dict = {"repair": {}}
     for name, m in meshes.items():
         if not isinstance(m, Mesh):
             raise InputError(f"leaflet {name!r} is a {type(m).__name__}, not a Mesh; read it with read_mesh().")
-        m.validate()
-    stage_reports: dict = {}
+        try:
+            meshes[name], stage_reports["repair"][name] = repair_mesh(m, s.units, check_size=s.check_size)
+        except MitralGeomError as exc:
+            raise type(exc)(f"{name}: {exc}" if len(meshes) > 1 else str(exc)) from exc
 
     # ---- fit
     report(0.02, "fitting the superquadric")
@@ -535,8 +548,10 @@ def analyze(mesh, settings: Settings | None = None, progress=None, point_data_at
                                  "Leaflet length (middle)": leaf.leaflet_length(0.5)}
         report(1.0, "done")
         return ValveModel(s, sq, fit_rep, leaflets, stage_reports)
-    if s.leaflet_model not in ("chart", "superquadric"):
+    if s.leaflet_model not in LEAFLET_MODELS:
         raise InputError(f"leaflet_model must be 'chart' or 'superquadric', got {s.leaflet_model!r}.")
+    # the orders used are saved with the model
+    s = replace(s, K=s.orders()[0], L=s.orders()[1])
 
     # ---- partition
     report(0.3, "partitioning atrial / ventricular sides")

@@ -4,6 +4,11 @@ Slicer is imported inside the functions, so the library imports without it. Ever
 takes the scene as an argument. MRML holds coordinates in RAS; the library in LPS: points
 are converted on the way in (RAS -> LPS) and out (LPS -> RAS).
 
+A segment comes in through its segmentation's source representation: voxels (binary labelmap)
+give the surface the library makes from a label map (`imaging.label_surfaces`), so that the
+same label map gives the same numbers in Slicer and through the library; a closed-surface
+source gives that surface.
+
 Results of one analysed valve go into one subject-hierarchy folder: model nodes (the
 superquadric band, atrial, ventricular and medial surfaces with their point scalars),
 closed-curve markups for the annulus and the free edge, a point list of the annulus
@@ -45,10 +50,7 @@ def mesh_from_model_node(model_node) -> Mesh:
     return mesh
 
 
-def mesh_from_segment(segmentation_node, segment_id: str) -> Mesh:
-    """`Mesh` (LPS) of one segment's closed-surface representation."""
-    import vtk
-
+def _check_segment(segmentation_node, segment_id: str):
     segmentation = segmentation_node.GetSegmentation() if segmentation_node is not None else None
     if segmentation is None:
         raise InputError("no segmentation node given.")
@@ -56,6 +58,100 @@ def mesh_from_segment(segmentation_node, segment_id: str) -> Mesh:
     # An empty or unknown id makes Slicer's converters misbehave: check it first.
     if not segment_id or segment_id not in ids:
         raise InputError(f"segment {segment_id!r} is not in {segmentation_node.GetName()!r}; its segments are {ids}.")
+    return segmentation
+
+
+def segment_mask_image(segmentation_node, segment_id: str):
+    """One segment's voxels as a SimpleITK uint8 image (1 inside), in physical LPS mm.
+
+    The voxels are the segment's binary labelmap as the segmentation holds it: its source
+    representation when that is a labelmap (painted, thresholded, imported from a label map),
+    else Slicer's conversion of the source.
+    """
+    import SimpleITK as sitk
+    import slicer
+    from vtkmodules.util import numpy_support
+
+    segmentation = _check_segment(segmentation_node, segment_id)
+    labelmap_name = slicer.vtkSegmentationConverter.GetBinaryLabelmapRepresentationName()
+    if not segmentation.ContainsRepresentation(labelmap_name):
+        segmentation_node.CreateBinaryLabelmapRepresentation()
+    image = slicer.vtkOrientedImageData()
+    if not segmentation_node.GetBinaryLabelmapRepresentation(segment_id, image):
+        raise InputError(f"segment {segment_id!r} of {segmentation_node.GetName()!r} has no voxels (binary labelmap).")
+    dims = image.GetDimensions()
+    scalars = image.GetPointData().GetScalars()
+    if min(dims) <= 0 or scalars is None:
+        raise InputError(f"segment {segment_id!r} is empty; paint or threshold it first.")
+    arr = numpy_support.vtk_to_numpy(scalars).reshape(dims[2], dims[1], dims[0]) != 0
+    if not arr.any():
+        raise InputError(f"segment {segment_id!r} is empty; paint or threshold it first.")
+    ijk_to_ras = _image_to_world(image)
+    extent = list(image.GetExtent())
+    # Slicer keeps a segment's voxels cropped to where it is nonzero; on the segmentation's
+    # reference grid (e.g. the label map it was imported from) when that is the same lattice,
+    # so that the surface is made on the very grid the library would use.
+    reference = slicer.vtkOrientedImageData()
+    geometry = segmentation.GetConversionParameter(
+        slicer.vtkSegmentationConverter.GetReferenceImageGeometryParameterName())
+    if geometry and slicer.vtkSegmentationConverter.DeserializeImageGeometry(geometry, reference, False) \
+            and np.allclose(_image_to_world(reference), ijk_to_ras, atol=1e-6):
+        ref_extent = reference.GetExtent()
+        full = [min(extent[0], ref_extent[0]), max(extent[1], ref_extent[1]), min(extent[2], ref_extent[2]),
+                max(extent[3], ref_extent[3]), min(extent[4], ref_extent[4]), max(extent[5], ref_extent[5])]
+        padded = np.zeros((full[5] - full[4] + 1, full[3] - full[2] + 1, full[1] - full[0] + 1), bool)
+        k, j, i = extent[4] - full[4], extent[2] - full[2], extent[0] - full[0]
+        padded[k:k + arr.shape[0], j:j + arr.shape[1], i:i + arr.shape[2]] = arr
+        arr, extent = padded, full
+    spacing = np.linalg.norm(ijk_to_ras[:3, :3], axis=0)
+    first = np.array(extent[::2], float)  # the extent need not start at 0
+    origin_ras = ijk_to_ras[:3, :3] @ first + ijk_to_ras[:3, 3]
+    direction_lps = (ijk_to_ras[:3, :3] / spacing) * _LPS_RAS[:, None]
+    out = sitk.GetImageFromArray(arr.astype(np.uint8))
+    out.SetSpacing(tuple(float(v) for v in spacing))
+    out.SetOrigin(tuple(float(v) for v in origin_ras * _LPS_RAS))
+    out.SetDirection(tuple(float(v) for v in direction_lps.ravel()))
+    return out
+
+
+def _image_to_world(image) -> np.ndarray:
+    import vtk
+
+    m = vtk.vtkMatrix4x4()
+    image.GetImageToWorldMatrix(m)
+    return np.array([[m.GetElement(i, j) for j in range(4)] for i in range(4)])
+
+
+def segment_source_representation(segmentation_node) -> str:
+    """"labelmap" or "closed surface": what the segmentation's segments are made of."""
+    import slicer
+
+    name = segmentation_node.GetSegmentation().GetSourceRepresentationName()
+    return "closed surface" if name == slicer.vtkSegmentationConverter.GetClosedSurfaceRepresentationName() else "labelmap"
+
+
+def mesh_from_segment(segmentation_node, segment_id: str, representation: str | None = None) -> Mesh:
+    """`Mesh` (LPS) of one segment, from the segmentation's source representation.
+
+    * Binary labelmap source (painted, thresholded, imported label maps): the surface of the
+      segment's voxels computed exactly as `imaging.label_surfaces` computes it from a label
+      map (flying edges, the same smoothing, largest piece), so a label map gives the same
+      numbers through Slicer as through the library, whatever the segmentation's
+      closed-surface conversion settings (its smoothing factor is not used).
+    * Closed-surface source (a surface imported into the segmentation): that surface.
+
+    ``representation`` ("labelmap" or "closed surface") overrides the choice.
+    """
+    import vtk
+
+    _check_segment(segmentation_node, segment_id)
+    representation = representation or segment_source_representation(segmentation_node)
+    if representation == "labelmap":
+        from .imaging import label_surfaces
+
+        return label_surfaces(segment_mask_image(segmentation_node, segment_id), {"segment": 1})["segment"]
+    if representation != "closed surface":
+        raise InputError(f"representation must be 'labelmap' or 'closed surface', not {representation!r}.")
     segmentation_node.CreateClosedSurfaceRepresentation()
     poly = vtk.vtkPolyData()
     segmentation_node.GetClosedSurfaceRepresentation(segment_id, poly)
@@ -294,9 +390,11 @@ def labelmap_to_segmentation(scene, labelmap_node, names: dict | None = None, se
     if labelmap_node is None or labelmap_node.GetImageData() is None:
         raise InputError("the label-map volume has no image data.")
     seg = segmentation_node or scene.AddNewNodeByClass("vtkMRMLSegmentationNode", labelmap_node.GetName() + " segments")
-    logic = slicer.vtkSlicerSegmentationsModuleLogic()
-    logic.SetMRMLScene(scene)
-    if not logic.ImportLabelmapToSegmentationNode(labelmap_node, seg):
+    if not seg.GetSegmentation().GetConversionParameter(
+            slicer.vtkSegmentationConverter.GetReferenceImageGeometryParameterName()):
+        # the label map's grid is the segmentation's: its segments' surfaces are then made on it
+        seg.SetReferenceImageGeometryParameterFromVolumeNode(labelmap_node)
+    if not slicer.vtkSlicerSegmentationsModuleLogic.ImportLabelmapToSegmentationNode(labelmap_node, seg):
         raise InputError(f"could not import {labelmap_node.GetName()!r} as segments.")
     segmentation = seg.GetSegmentation()
     for i in range(segmentation.GetNumberOfSegments()):

@@ -341,6 +341,37 @@ class DirectNormal:
     objective_data = ToeplitzNormal.objective_data
 
 
+class TrendProjectedNormal:
+    """A normal operator with a few unpenalised real trend columns D (N, m) eliminated.
+
+    Minimising 1/2 |W^(1/2)(D p + A c - d)|^2 over p exactly leaves the problem in c alone
+    with the operator ``A^H W A - U G^-1 U^H`` (U = A^H W D, G = D^T W D): the Toeplitz
+    operator plus a rank-m correction, so each iteration costs m extra dot products.
+    """
+
+    def __init__(self, op, u, omega, weights, design, data):
+        self.op = op
+        self.shape = op.shape
+        self.U = np.stack([_nufft1(u, omega, (weights * col).astype(np.complex128), op.shape) for col in design.T])
+        self.G = (design * weights[:, None]).T @ design
+        self.b = (design * weights[:, None]).T @ data
+        self.G_inv_b = np.linalg.solve(self.G, self.b)
+        self.rhs = op.rhs - np.tensordot(self.G_inv_b, self.U, axes=1)
+        self.data_energy = op.data_energy - float(self.b @ self.G_inv_b)
+
+    def _Uh(self, c):
+        return np.real(np.einsum("mkl,kl->m", np.conj(self.U), c))
+
+    def apply(self, c):
+        return self.op.apply(c) - np.tensordot(np.linalg.solve(self.G, self._Uh(c)), self.U, axes=1)
+
+    def trend(self, c) -> np.ndarray:
+        """The trend coefficients p that go with c."""
+        return np.linalg.solve(self.G, self.b - self._Uh(c))
+
+    objective_data = ToeplitzNormal.objective_data
+
+
 def _power_iteration(op, shape, iters: int = 60, seed: int = 0) -> float:
     rng = np.random.default_rng(seed)
     x = rng.normal(size=shape) + 1j * rng.normal(size=shape)
@@ -421,6 +452,13 @@ def _debias(op, c, iters: int = 300, tol: float = 1e-10):
 
 def fit_field(eta, omega, values, weights=None, settings: SpectralSettings | None = None,
               warm_start: "SpectralField | None" = None, method: str = "toeplitz") -> SpectralField:
+    """Fit a `SpectralField` to samples (eta_i, omega_i, d_i); see `fit_field_and_trend`."""
+    return fit_field_and_trend(eta, omega, values, weights, settings, warm_start, method)[0]
+
+
+def fit_field_and_trend(eta, omega, values, weights=None, settings: SpectralSettings | None = None,
+                        warm_start: "SpectralField | None" = None, method: str = "toeplitz",
+                        trend: np.ndarray | None = None) -> tuple[SpectralField, np.ndarray | None]:
     """Fit a `SpectralField` to samples (eta_i, omega_i, d_i) with quadrature weights.
 
     Parameters
@@ -432,6 +470,9 @@ def fit_field(eta, omega, values, weights=None, settings: SpectralSettings | Non
     warm_start : SpectralField, optional
         Start FISTA from these coefficients (e.g. a fit with fewer modes or a previous run).
     method : "toeplitz" (FFTs per iteration) or "direct" (two NUFFTs per iteration)
+    trend : (N, m) real array, optional
+        Columns fitted jointly with the modes but not penalised (e.g. a low-order
+        polynomial); their coefficients are returned (None without a trend).
 
     Raises
     ------
@@ -468,6 +509,9 @@ def fit_field(eta, omega, values, weights=None, settings: SpectralSettings | Non
     if op_cls is None:
         raise InputError(f"unknown method {method!r}; use 'toeplitz' or 'direct'.")
     op = op_cls(u, w_om, wn, s.K, s.L, data=d)
+    if trend is not None:
+        trend = np.asarray(trend, float).reshape(n, -1)
+        op = TrendProjectedNormal(op, u, w_om, wn, trend, d)
     start = None if warm_start is None else warm_start.resized(s.K, s.L).coefficients
     c, iters, converged, Lmax = fista(op, s, start)
     if s.debias:
@@ -480,7 +524,7 @@ def fit_field(eta, omega, values, weights=None, settings: SpectralSettings | Non
                           time.perf_counter() - t0, n, method)
     log.info("spectral fit: %d samples, K=%d L=%d, %d iterations, %d nonzeros, rms %.4f mm",
              n, s.K, s.L, iters, report.nonzeros, rms)
-    return SpectralField(c, report)
+    return SpectralField(c, report), (op.trend(c) if trend is not None else None)
 
 
 # ============================================================ boundaries

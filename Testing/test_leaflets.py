@@ -94,9 +94,6 @@ def test_harmonic_chart_is_one_to_one_on_a_folded_sheet():
     assert np.abs(uv - uv_true).max() < 0.02
 
 
-@pytest.mark.xfail(strict=True, reason="known defect: the polynomial and cosine parts are fitted by "
-                   "backfitting, which converges slowly where both bases overlap; errors reach 0.3 of 0.3 "
-                   "at the chart's corners (interior 0.035)")
 def test_chart_field_recovers_a_smooth_field():
     rng = np.random.default_rng(1)
     s, t = rng.uniform(0, 1, 6000), rng.uniform(0, 1, 6000)
@@ -111,6 +108,12 @@ def test_chart_field_recovers_a_smooth_field():
     assert np.abs(f.evaluate(S, T) - truth(S, T)).max() < 2e-3  # edges included: no kinks
     again = ChartField.from_array(f.coefficient_array(), 8, 8)
     assert np.allclose(again.evaluate(S, T), f.evaluate(S, T))
+    # a field that is none of the basis' functions: odd in t at the edges, smooth otherwise
+    def other(s, t):
+        return 10 * np.sin(1.3 * s + 0.4) * np.cos(2.1 * t) + np.exp(s * t)
+
+    g = fit_chart_field(s, t, other(s, t), np.ones_like(s), 8, 8)
+    assert np.abs(g.evaluate(S, T) - other(S, T)).max() < 0.03  # of a range of ~10
 
 
 def test_smooth_arc_keeps_ends_and_length():

@@ -163,3 +163,59 @@ def test_population_from_scene_folders(scene):
     assert abs(np.median(t) - np.mean(both)) < 0.1
     along = mrml.model_to_scene(scene, pop.model_along_mode(0, 2.0), "Population mode")
     assert along["medial"].GetPolyData().GetNumberOfPoints() == nodes["medial"].GetPolyData().GetNumberOfPoints()
+
+
+def _labelmap_node(scene, image, name):
+    """A label-map volume node holding a SimpleITK label image (LPS) with its geometry (RAS)."""
+    import SimpleITK as sitk
+    import vtk
+
+    node = scene.AddNewNodeByClass("vtkMRMLLabelMapVolumeNode", name)
+    slicer.util.updateVolumeFromArray(node, sitk.GetArrayFromImage(image).astype(np.int16))
+    m = vtk.vtkMatrix4x4()
+    direction = np.array(image.GetDirection()).reshape(3, 3) * np.array(image.GetSpacing())
+    ijk_to_ras = np.eye(4)
+    ijk_to_ras[:3, :3] = direction * np.array([[-1.0], [-1.0], [1.0]])
+    ijk_to_ras[:3, 3] = np.array(image.GetOrigin()) * [-1.0, -1.0, 1.0]
+    for i in range(4):
+        for j in range(4):
+            m.SetElement(i, j, ijk_to_ras[i, j])
+    node.SetIJKToRASMatrix(m)
+    return node
+
+
+def test_labelmap_segment_gives_the_library_surface_whatever_the_conversion_settings(scene):
+    """A labelmap segment's surface is the library's surface of the same label map, point for
+    point, not Slicer's smoothed closed surface."""
+    import SimpleITK as sitk
+
+    from MitralGeomLib import imaging, mrml
+
+    lm = imaging.read_image(mg.sample_data_path("mvtool_3dtee/008_00_gt.nii.gz"))
+    node = _labelmap_node(scene, lm, "mvtool")
+    seg = mrml.labelmap_to_segmentation(scene, node, {2: "anterior leaflet", 3: "posterior leaflet"})
+    seg.GetSegmentation().SetConversionParameter("Smoothing factor", "0.9")
+    assert mrml.segment_source_representation(seg) == "labelmap"
+    seg_id = mrml.segment_id_by_name(seg, "posterior leaflet")
+    mask = mrml.segment_mask_image(seg, seg_id)
+    # on the label map's own grid (the segment's voxels are kept cropped by Slicer)
+    assert mask.GetSize() == lm.GetSize() and np.allclose(mask.GetOrigin(), lm.GetOrigin())
+    assert np.allclose(mask.GetDirection(), lm.GetDirection()) and np.allclose(mask.GetSpacing(), lm.GetSpacing())
+    assert np.array_equal(sitk.GetArrayFromImage(mask) == 1, sitk.GetArrayFromImage(lm) == 3)
+    ours = mrml.mesh_from_segment(seg, seg_id)
+    theirs = imaging.label_surfaces(lm, {"posterior": 3})["posterior"]
+    assert np.array_equal(ours.faces, theirs.faces) and np.allclose(ours.points, theirs.points, atol=1e-9)
+    # forced through Slicer's closed surface instead: a different (smoothed) surface
+    smoothed = mrml.mesh_from_segment(seg, seg_id, representation="closed surface")
+    assert smoothed.n_points != theirs.n_points
+    with pytest.raises(mg.InputError, match="representation"):
+        mrml.mesh_from_segment(seg, seg_id, representation="voxels")
+
+
+def test_empty_labelmap_segment_says_so(scene):
+    from MitralGeomLib import mrml
+
+    seg = scene.AddNewNodeByClass("vtkMRMLSegmentationNode", "empty")
+    seg_id = seg.GetSegmentation().AddEmptySegment("", "leaflets")
+    with pytest.raises(mg.InputError, match="empty"):
+        mrml.mesh_from_segment(seg, seg_id)
