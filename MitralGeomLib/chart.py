@@ -108,6 +108,31 @@ def chart_orders(n_samples: int, length_mm: float, width_mm: float, spacing_mm: 
     return K, L
 
 
+def covered_orders(s, t, K: int, L: int, min_per_cell: int = 2, max_empty: float = 0.01) -> tuple[int, int]:
+    """Lower (K, L) until the samples cover the chart at that resolution.
+
+    Mode (k, l) resolves features of 1/(2k) x 1/(2l) of the chart; a cell of that size
+    with (almost) no sample leaves the modes free there, so they swing. The orders are
+    lowered, the one with the finer cells first, until at most ``max_empty`` of the
+    cells hold fewer than ``min_per_cell`` samples.
+    """
+    s, t = np.asarray(s, float), np.asarray(t, float)
+    while K > 1 or L > 1:
+        ns, nt = 2 * max(K, 1), 2 * max(L, 1)
+        i = np.clip((s * ns).astype(int), 0, ns - 1)
+        j = np.clip((t * nt).astype(int), 0, nt - 1)
+        counts = np.bincount(i * nt + j, minlength=ns * nt)
+        if np.mean(counts < min_per_cell) <= max_empty:
+            break
+        if L >= 2 * K and L > 1:
+            L -= max(1, L // 10)
+        elif K > 1:
+            K -= 1
+        else:
+            L -= 1
+    return K, L
+
+
 def _legendre_design(s, t, degree: int = POLY_DEGREE) -> np.ndarray:
     vs = legendre.legvander(2.0 * np.asarray(s) - 1.0, degree)
     vt = legendre.legvander(2.0 * np.asarray(t) - 1.0, degree)

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .chart import ChartField, chart_orders, fit_chart_field, folded_fraction, harmonic_chart
+from .chart import ChartField, chart_orders, covered_orders, fit_chart_field, folded_fraction, harmonic_chart
 from .closest import SurfaceLocator
 from .errors import InputError, MeshError
 from .measures import best_fit_plane, join_arcs, polyline_length
@@ -46,7 +46,8 @@ MEDIAL = ("x", "y", "z")
 
 #: Self-check bounds: above them `ValveModel.warnings` says so and the CLI exits 3.
 QUALITY_BOUNDS = {"reconstruction_mean_mm": 0.5, "reconstruction_p95_mm": 1.5, "folded_fraction": 0.01,
-                  "thickness_check_relative": 0.15}
+                  "thickness_check_relative": 0.15, "negative_thickness_fraction": 0.01,
+                  "free_edge_height_mm": 2.0}
 
 
 @dataclass
@@ -310,7 +311,7 @@ def split_rims(curves: dict, axis: np.ndarray, tolerance_mm: float, bins: int = 
                                 "and free edge cannot be told apart (a leaflet alone, or leaflets far apart?).")
             ann_idx = (start + np.arange(length)) % n
             free_idx = (start + length + np.arange(n - length)) % n
-            arcs[name] = (smooth_arc(c[ann_idx], arc_sigma_mm),
+            arcs[name] = (straighten_ends(smooth_arc(c[ann_idx], arc_sigma_mm), 2 * arc_sigma_mm, 4 * arc_sigma_mm),
                           smooth_arc(c[np.r_[ann_idx[-1], free_idx, ann_idx[0]]][::-1], arc_sigma_mm))
         # reorder the free edge from the annulus arc's first end to its last
         for name, (ann, fre) in arcs.items():
@@ -400,6 +401,18 @@ def analyze_leaflets(meshes: dict, settings, report=None, stage_reports: dict | 
     for i, (name, s) in enumerate(sides.items()):
         report(0.2 + 0.6 * i / len(sides), f"chart and fields of {name}")
         leaflets[name] = _fit_leaflet(name, s, arcs[name], axes, settings, stage_reports)
+        # A free edge hangs below the annulus (into the ventricle), or by a little above it
+        # where a leaflet prolapses; far above it, the leaflet is upside down or not of
+        # this valve.
+        leaflets[name].quality["free_edge_height_mm"] = float(np.mean(axes.to_local(leaflets[name].free_edge_curve)[:, 2]))
+    # Neighbouring leaflets meet at the commissures: each end of an annulus arc lies by
+    # the nearest end of another leaflet's arc.
+    ends = {n: l.commissures for n, l in leaflets.items()}
+    for name, leaf in leaflets.items():
+        others = np.vstack([e for n, e in ends.items() if n != name])
+        leaf.quality["commissure_gap_mm"] = float(np.linalg.norm(leaf.commissures[:, None] - others[None], axis=2)
+                                                  .min(axis=1).max())
+        leaf.quality["commissure_gap_bound_mm"] = 2.0 + 3.0 * thickness
     return leaflets, valve
 
 
@@ -407,7 +420,7 @@ def _arclength(c: np.ndarray) -> np.ndarray:
     return np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(c, axis=0), axis=1))]
 
 
-def commissural_corners(free: np.ndarray, window_mm: float = 1.5, min_turn_deg: float = 50.0,
+def commissural_corners(free: np.ndarray, window_mm: float = 1.5, min_turn_deg: float = 35.0,
                         reach: float = 0.35) -> tuple[int, int]:
     """Where a leaflet's rim, after the annulus, turns from its commissural edges onto the
     free edge proper: the sharpest turn within the first and last ``reach`` of the arc
@@ -435,45 +448,79 @@ def commissural_corners(free: np.ndarray, window_mm: float = 1.5, min_turn_deg: 
     return sharpest(d <= reach * total, 0), sharpest(d >= (1 - reach) * total, len(free) - 1)
 
 
-def _chart_of_side(side: Mesh, annulus: np.ndarray, free: np.ndarray, reach_mm: float, corners=None):
-    """(s, t) of every vertex of one side; its boundary goes onto the square's edges.
+def _without_pinches(side: Mesh) -> Mesh:
+    """The side less the triangles at vertices where its boundary touches itself, so its
+    outer boundary is one simple loop (largest piece kept)."""
+    for _ in range(10):
+        he = side.half_edges()
+        b = he.directed[he.use_count() == 1]
+        pinch = np.flatnonzero(np.bincount(b[:, 0], minlength=side.n_points) > 1)
+        if len(pinch) == 0:
+            break
+        keep = ~np.isin(side.faces, pinch).any(axis=1)
+        side, _ = side.submesh(keep)
+        comp = side.face_components()
+        side, _ = side.submesh(comp == np.argmax(np.bincount(comp, weights=side.face_areas())))
+    return side
 
-    The rim is four arcs: the annulus (s = 0), the commissural edge at the first
-    commissure (t = 0), the free edge proper (s = 1) and the other commissural edge
-    (t = 1), split at ``corners`` (indices into ``free``, `commissural_corners`). Every
-    boundary vertex within ``reach_mm`` of the rim (the side's edge may touch itself at a
-    vertex, so it need not chain into one loop) takes the coordinates of its nearest rim
-    point, by arc length along its arc. Along the smooth rim these run monotonically, so
-    the boundary goes round the square once and the harmonic chart is one-to-one
-    (boundary loops far from the rim are holes and stay free).
+
+def _chart_of_side(side: Mesh, annulus: np.ndarray, free: np.ndarray, corners=None):
+    """(s, t) of every vertex of one side, whose outer boundary goes round the square once.
+
+    The rim is four arcs: the annulus (s = 0, t from 0 to 1), the commissural edge at the
+    second commissure (t = 1), the free edge proper (s = 1) and the commissural edge at
+    the first (t = 0), split at ``corners`` (indices into ``free``, from
+    `commissural_corners`). Round the side's outer boundary loop, each vertex takes the
+    rim position tau in [0, 4) of its nearest rim point (a unit per arc, by arc length);
+    tau is made non-decreasing along the loop (the boundary of a side trimmed off its rim
+    may jitter back a little), and mapped onto the square's edges. A monotone boundary map
+    onto a convex polygon with positive weights is an embedding: the chart cannot fold.
+    Returns (uv, the side's mesh: `_without_pinches` of it).
     """
-    he = side.half_edges()
-    boundary = np.unique(he.directed[he.use_count() == 1].ravel())
-    if len(boundary) == 0:
+    side = _without_pinches(side)
+    loops = side.boundary_loops()
+    if not loops:
         raise MeshError("a leaflet side has no boundary: its two sides were not told apart.")
+    loop = max(loops, key=lambda l: polyline_length(side.points[l]))
 
     def frac(c):
         d = _arclength(c)
         return d / max(d[-1], 1e-12)
 
     i1, i2 = corners if corners is not None else (0, len(free) - 1)
-    edge1, proper, edge2 = free[:i1 + 1], free[i1:i2 + 1], free[i2:]
-    pieces = [(annulus, np.zeros(len(annulus)), frac(annulus)),
-              (proper, np.ones(len(proper)), frac(proper))]
-    if len(edge1) > 1:
-        pieces.append((edge1, frac(edge1), np.zeros(len(edge1))))
-    if len(edge2) > 1:
-        pieces.append((edge2, 1.0 - frac(edge2), np.ones(len(edge2))))
-    rim = np.vstack([p for p, _, _ in pieces])
-    rim_s = np.concatenate([s for _, s, _ in pieces])
-    rim_t = np.concatenate([t for _, _, t in pieces])
-    dist, nearest = cKDTree(rim).query(side.points[boundary])
-    fixed = boundary[dist <= reach_mm]
-    nearest = nearest[dist <= reach_mm]
-    if len(fixed) < 8:
-        raise MeshError("a leaflet side's boundary does not follow its rim.")
-    uv = np.stack([rim_s[nearest], rim_t[nearest]], 1)
-    return harmonic_chart(side, fixed, uv), fixed
+    pieces = [annulus, free[i2:][::-1], free[i1:i2 + 1][::-1], free[:i1 + 1][::-1]]
+    rim = np.vstack([p for p in pieces if len(p) > 1])
+    tau = np.concatenate([k + frac(p) for k, p in enumerate(pieces) if len(p) > 1])
+    _, nearest = cKDTree(rim).query(side.points[loop])
+    tau_loop = tau[nearest]
+    # run the loop the way tau grows, from the vertex nearest the first commissure
+    step = np.angle(np.exp(1j * np.pi / 2 * np.diff(np.r_[tau_loop, tau_loop[:1]])))
+    if step.sum() < 0:
+        loop, tau_loop = loop[::-1], tau_loop[::-1]
+    start = int(np.argmin(np.minimum(tau_loop, 4.0 - tau_loop)))
+    loop, tau_loop = np.roll(loop, -start), np.roll(tau_loop, -start)
+    jumps = np.diff(tau_loop)
+    unwrapped = tau_loop - 4.0 * np.r_[0, np.cumsum(jumps > 2.0)] + 4.0 * np.r_[0, np.cumsum(jumps < -2.0)]
+    unwrapped -= 4.0 * np.floor(unwrapped[0] / 4.0 + 0.5)
+    mono = np.clip(np.maximum.accumulate(unwrapped), 0.0, 4.0)
+    # Each arc of the square is the run of loop vertices nearest that arc of the rim;
+    # along it the vertices are spread by the loop's own arc length (nearest rim points
+    # bunch where the trimmed boundary is not parallel to the rim).
+    piece = np.minimum(np.floor(mono), 3).astype(int)
+    seg = np.linalg.norm(side.points[np.roll(loop, -1)] - side.points[loop], axis=1)
+    along = np.r_[0.0, np.cumsum(seg)]  # along[i]: from the loop's start to vertex i; along[-1] the whole loop
+    uv = np.empty((len(loop), 2))
+    edges = ((lambda x: 0 * x, lambda x: x), (lambda x: x, lambda x: 1 + 0 * x),
+             (lambda x: 1 + 0 * x, lambda x: 1 - x), (lambda x: 1 - x, lambda x: 0 * x))
+    for k, (s_of, t_of) in enumerate(edges):
+        idx = np.flatnonzero(piece == k)
+        if len(idx) == 0:
+            continue
+        later = np.flatnonzero(piece > k)
+        end = along[later[0]] if len(later) else along[-1]
+        x = (along[idx] - along[idx[0]]) / max(end - along[idx[0]], 1e-12)
+        uv[idx] = np.stack([s_of(x), t_of(x)], 1)
+    return harmonic_chart(side, loop, uv), side
 
 
 def _gap_samples(s, t, predict, weight, grid: int = 48):
@@ -509,7 +556,7 @@ def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings, sta
     f = atrial.faces
     edge = float(np.linalg.norm(atrial.points[f[:, 1]] - atrial.points[f[:, 0]], axis=1).mean())
     corners = commissural_corners(free, window_mm=max(1.5, 2.0 * band))
-    uv, _ = _chart_of_side(atrial, annulus, free, band + 4.0 * edge, corners)
+    uv, atrial = _chart_of_side(atrial, annulus, free, corners)
     areas = atrial.face_areas()
     folded = folded_fraction(atrial.faces, uv, areas)
     # medial samples: atrial vertices paired with the ventricular side
@@ -534,9 +581,11 @@ def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings, sta
     spacing = np.sqrt(area / max(atrial.n_points, 1))
     K, L = settings.K, settings.L
     if K is None or L is None:
-        k_auto, l_auto = chart_orders(len(idx), area / max(width, 1e-9), width, spacing)
-        K = min(k_auto, 16) if K is None else K
-        L = min(l_auto, 32) if L is None else L
+        k_auto, l_auto = chart_orders(len(idx), area / max(width, 1e-9), width, spacing,
+                                      feature_mm=settings.chart_feature_mm)
+        k_auto, l_auto = covered_orders(s_, t_, min(k_auto, 16), min(l_auto, 32), min_per_cell=1, max_empty=0.05)
+        K = k_auto if K is None else K
+        L = l_auto if L is None else L
     local = axes.to_local(med)
     spec = settings.spectral_settings(K, L)
     medial = {k: fit_chart_field(s_, t_, local[:, j], weights, K, L, spec, _gap_samples)
@@ -584,16 +633,36 @@ def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings, sta
 
 
 def _mid_sheet_edge(leaf: ChartLeaflet, tips: np.ndarray, n: int = 60) -> np.ndarray:
-    """Rim tip points moved half the local thickness back into the sheet: from each tip
-    towards the nearest point of the model's mid-sheet, in the sheet's tangent plane."""
+    """Rim tip points moved half the local thickness back into the sheet: across the rim
+    (perpendicular to it, in the sheet's tangent plane), towards the model's mid-sheet."""
     g = np.linspace(0, 1, n)
     S, T = np.meshgrid(g, g, indexing="ij")
     m, normal, thick = leaf.mid_sheet(S.ravel(), T.ravel())
     _, j = cKDTree(m).query(tips)
-    inward = m[j] - tips
-    inward -= np.einsum("ij,ij->i", inward, normal[j])[:, None] * normal[j]
-    inward /= np.maximum(np.linalg.norm(inward, axis=1, keepdims=True), 1e-12)
-    return tips + 0.5 * np.maximum(thick[j], 0.0)[:, None] * inward
+    across = np.cross(normal[j], np.gradient(tips, axis=0))
+    across /= np.maximum(np.linalg.norm(across, axis=1, keepdims=True), 1e-12)
+    across *= np.sign(np.einsum("ij,ij->i", across, m[j] - tips))[:, None]
+    return tips + 0.5 * np.maximum(thick[j], 0.0)[:, None] * across
+
+
+def straighten_ends(arc: np.ndarray, end_mm: float, fit_mm: float) -> np.ndarray:
+    """Replace the last ``end_mm`` at each end of an arc by the quadratic that fits the
+    ``fit_mm`` before it, extrapolated: where a rim turns a corner (an annulus arc into
+    its commissural edge) the traced curve rounds it off, which would pull the
+    commissures inwards."""
+    arc = np.asarray(arc, float).copy()
+    d = _arclength(arc)
+    if d[-1] < 3 * (end_mm + fit_mm):
+        return arc
+    for flip in (False, True):
+        u = d[-1] - d[::-1] if flip else d
+        a = arc[::-1] if flip else arc
+        fit = (u >= end_mm) & (u <= end_mm + fit_mm)
+        coef = np.polynomial.polynomial.polyfit(u[fit], a[fit], 2)
+        head = u < end_mm
+        a[head] = np.polynomial.polynomial.polyval(u[head], coef).T
+        arc = a[::-1] if flip else a
+    return arc
 
 
 def _ray_thickness(mesh: Mesh, points, normals, reach):
@@ -639,7 +708,7 @@ def leaflet_quality(leaf: ChartLeaflet, mesh: Mesh, folded: float, settings, n_c
             "thickness_check_median_mm": float(np.median(diff)) if ok.any() else float("nan"),
             "thickness_check_p95_mm": float(np.percentile(np.abs(diff), 95)) if ok.any() else float("nan"),
             "thickness_check_rays": int(ok.sum()), "thickness_median_mm": float(np.median(thick)),
-            "negative_thickness_fraction": float(np.mean(thick <= 0))}
+            "negative_thickness_fraction": float(np.mean(surf["medial"].point_data["thickness"] <= 0))}
 
 
 def quality_warnings(name: str, q: dict) -> list[str]:
@@ -660,8 +729,17 @@ def quality_warnings(name: str, q: dict) -> list[str]:
             abs(med) > b["thickness_check_relative"] * max(q.get("thickness_median_mm", 0), 0.05):
         out.append(f"{name}: the model's thickness differs by {med:+.2f} mm (median) from rays cast through the "
                    f"input (bound {b['thickness_check_relative']:.0%} of {q['thickness_median_mm']:.2f} mm).")
+    if q.get("free_edge_height_mm", -np.inf) > b["free_edge_height_mm"]:
+        out.append(f"{name}: its free edge lies {q['free_edge_height_mm']:.1f} mm above the annulus, on the atrial "
+                   f"side (bound {b['free_edge_height_mm']} mm): a leaflet upside down or not of this valve, or a "
+                   "severe prolapse; check the segments.")
+    if q.get("commissure_gap_mm", 0) > q.get("commissure_gap_bound_mm", np.inf):
+        out.append(f"{name}: one end of its annulus arc lies {q['commissure_gap_mm']:.1f} mm from every other "
+                   f"leaflet's (bound {q['commissure_gap_bound_mm']:.1f} mm: 2 mm and three thicknesses): the "
+                   "leaflets do not meet at a commissure. Are they of one valve, and all given?")
     if q.get("thickness_check_rays", 1) == 0:
         out.append(f"{name}: no ray through the model's mid-sheet hit both sides of the input: thickness unchecked.")
-    if q.get("negative_thickness_fraction", 0) > 0:
-        out.append(f"{name}: {q['negative_thickness_fraction']:.1%} of the thickness field is <= 0.")
+    if q.get("negative_thickness_fraction", 0) > b["negative_thickness_fraction"]:
+        out.append(f"{name}: {q['negative_thickness_fraction']:.2%} of the thickness field is <= 0 "
+                   f"(bound {b['negative_thickness_fraction']:.1%}).")
     return out

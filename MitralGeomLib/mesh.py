@@ -574,8 +574,10 @@ def read_mesh(path) -> Mesh:
 def _can_fork() -> bool:
     import sys
 
+    # Never fork Slicer's GUI process (it has slicer.app); the slicer-core wheel's "slicer"
+    # package alone is no reason not to.
     return (hasattr(os, "fork") and os.environ.get(READ_IN_PROCESS_ENV) != "1"
-            and "slicer" not in sys.modules)  # never fork Slicer's GUI process
+            and not hasattr(sys.modules.get("slicer"), "app"))
 
 
 def _vtk_messages(text: str) -> str:

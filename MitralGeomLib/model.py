@@ -58,7 +58,8 @@ class Settings:
     leaflet_model: for leaflets given apart, "superquadric" (all over the shared
     superquadric) or "chart" (each over a chart of its own, with a self-check in
     `ValveModel.quality`; in development: right on phantoms, not yet on real echo data,
-    where its self-check says so).
+    where its self-check says so). chart_feature_mm: the smallest feature (half a
+    wavelength, mm) the default orders over a chart resolve; finer ones would fit noise.
     Surfaces: n_s x n_omega grid, or edge_mm (target edge length) when given.
     single_sheet_thickness_mm: thickness given to a single-sheet (mid-surface) input.
     units: of the input coordinates ("mm", "cm", "m", "um"), scaled to mm by the input
@@ -88,6 +89,7 @@ class Settings:
     edge_mm: float | None = None
     single_sheet_thickness_mm: float | None = None
     leaflet_model: str = "superquadric"
+    chart_feature_mm: float = 1.5
     units: str = "mm"
     check_size: bool = True
     seed: int = 0

@@ -41,6 +41,34 @@ def _field_map(ax, field_, leaf, title, cmap="RdBu_r", values=None):
     return im
 
 
+def _chart_figures(plt, leaf, directory: Path, tag: str) -> list[Path]:
+    """Thickness over a leaflet's chart, and its spectrum (leaflets modelled over charts)."""
+    g_s, g_t = np.linspace(0, 1, 121), np.linspace(0, 1, 241)
+    S, T = np.meshgrid(g_s, g_t, indexing="ij")
+    _, _, thick = leaf.mid_sheet(S.ravel(), T.ravel())
+    thick = thick.reshape(S.shape)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4), constrained_layout=True)
+    im = axes[0].pcolormesh(T, S, thick, shading="auto", cmap="viridis", vmin=float(thick.min()),
+                            vmax=float(thick.max()))
+    axes[0].invert_yaxis()
+    axes[0].set_xlabel("t (commissure to commissure)")
+    axes[0].set_ylabel("s (annulus 0 to free edge 1)")
+    axes[0].set_title(f"{leaf.name}: thickness over its chart (mm)")
+    fig.colorbar(im, ax=axes[0], label="mm")
+    f = leaf.thickness.cosine
+    k, l = f.mode_numbers()
+    im = axes[1].imshow(f.power_spectrum(-100), origin="lower", aspect="auto", cmap="magma",
+                        extent=[l[0] - 0.5, l[-1] + 0.5, k[0] - 0.5, k[-1] + 0.5], vmin=-100, vmax=0)
+    axes[1].set_xlabel("l (order across, t)")
+    axes[1].set_ylabel("k (order along, s)")
+    axes[1].set_title(f"{leaf.name}: thickness cosine spectrum (dB), {f.nonzeros()} of {f.coefficients.size} nonzero")
+    fig.colorbar(im, ax=axes[1], label="dB")
+    p = directory / f"{tag}thickness_map.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return [p]
+
+
 def figures(model, directory) -> list[Path]:
     """Write the report's PNG figures; returns their paths."""
     plt = _plt()
@@ -49,8 +77,13 @@ def figures(model, directory) -> list[Path]:
     directory = Path(directory)
     out = []
     sq = model.superquadric
+    from .leaflets import ChartLeaflet
+
     for name, leaf in model.leaflets.items():
         tag = "" if len(model.leaflets) == 1 else f"{name}_"
+        if isinstance(leaf, ChartLeaflet):
+            out += _chart_figures(plt, leaf, directory, tag)
+            continue
         # deviation maps
         fig, axes = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
         for ax, (side, f) in zip(axes, (("atrial", leaf.atrial), ("ventricular", leaf.ventricular))):
@@ -143,14 +176,17 @@ def figures(model, directory) -> list[Path]:
             fig.savefig(p, dpi=110)
             plt.close(fig)
             out.append(p)
-    # thickness on the 3-D medial surface
+    # thickness on the 3-D medial surface, in the valve frame
     med = model.surfaces()["medial"]
     fig = plt.figure(figsize=(6, 5), constrained_layout=True)
     ax = fig.add_subplot(projection="3d")
-    local = sq.to_local(med.points)
+    charts = [l for l in model.leaflets.values() if isinstance(l, ChartLeaflet)]
+    local = charts[0].axes.to_local(med.points) if charts else sq.to_local(med.points)
     tri = ax.plot_trisurf(local[:, 0], local[:, 1], local[:, 2], triangles=med.faces, cmap="viridis",
                           linewidth=0, antialiased=False)
-    tri.set_array(med.point_data["thickness"][med.faces].mean(axis=1))
+    per_face = med.point_data["thickness"][med.faces].mean(axis=1)
+    tri.set_array(per_face)
+    tri.set_clim(float(per_face.min()), float(per_face.max()))  # else the limits stay those of the heights
     fig.colorbar(tri, ax=ax, shrink=0.7, label="thickness (mm)")
     ax.view_init(35, -60)
     ax.set_title("medial surface, thickness")
@@ -169,7 +205,8 @@ def write_report(model, directory) -> list[Path]:
     doc = {"measurements": {k: {"value": v, "unit": model.units(k)} for k, v in meas.items()},
            "superquadric": model.superquadric.parameters(), "fit_report": model.fit_report.as_dict(),
            "fields": {n: {s: (getattr(l, s).report.as_dict() if getattr(l, s).report else None)
-                          for s in ("atrial", "ventricular")} for n, l in model.leaflets.items()},
+                          for s in ("atrial", "ventricular")} for n, l in model.leaflets.items() if hasattr(l, "atrial")},
+           "quality": model.quality, "warnings": model.warnings,
            "stages": model.stage_reports}
     from .model import _jsonable
 
@@ -180,6 +217,14 @@ def write_report(model, directory) -> list[Path]:
     sq_rows = "\n".join(f"<tr><td>{k}</td><td>{sqp[k]:.5g}</td></tr>" for k in ("a1", "a2", "a3", "e1", "e2", "theta", "x0", "y0", "z0"))
     imgs = "\n".join(f'<figure><img src="{p.name}" alt="{p.stem}"><figcaption>{p.stem.replace("_", " ")}</figcaption></figure>' for p in pngs)
     fit = model.fit_report
+    quality = "".join(f"<tr><td>{html.escape(n)}</td>" + "".join(f"<td>{v:.3g}</td>" for v in q.values()) + "</tr>"
+                      for n, q in model.quality.items())
+    if quality:
+        head = "".join(f"<th>{html.escape(k)}</th>" for k in next(iter(model.quality.values())))
+        quality = f"<h2>Self-check</h2><table><tr><th>leaflet</th>{head}</tr>{quality}</table>"
+    warnings = "".join(f"<li>{html.escape(w)}</li>" for w in model.warnings)
+    if warnings:
+        warnings = f'<h2 style="color:#b00">Warnings</h2><ul style="color:#b00">{warnings}</ul>'
     page = f"""<!DOCTYPE html>
 <html><head><meta charset="utf-8"><title>MitralGeom report</title>
 <style>body{{font-family:sans-serif;max-width:1200px;margin:auto}} table{{border-collapse:collapse}}
@@ -190,6 +235,7 @@ td,th{{border:1px solid #ccc;padding:2px 8px}} figure{{display:inline-block;marg
 {fit.rms_radial_mm:.3f} mm, 95th percentile {fit.p95_radial_mm:.3f} mm, {fit.n_points} points.</p>
 <div style="display:flex;gap:30px"><div><h2>Measurements</h2><table><tr><th>Metric</th><th>Value</th><th>Unit</th></tr>
 {rows}</table></div><div><h2>Superquadric</h2><table>{sq_rows}</table></div></div>
+{warnings}{quality}
 <h2>Figures</h2>{imgs}
 </body></html>
 """

@@ -1,0 +1,180 @@
+"""Closed and partly open valves given leaflet by leaflet, over leaflet charts, against the
+closed-valve phantom family's truth: thickness, rims, ring, fidelity, label maps, refusals."""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+import MitralGeomLib as mg
+from MitralGeomLib import imaging
+from MitralGeomLib.mesh import join_meshes
+from MitralGeomLib.phantom_closed import closed_phantom_family, closed_phantom_labelmap, make_closed_phantom, resolution_for
+
+CHART = mg.Settings(leaflet_model="chart")
+FAMILY = dict(closed_phantom_family())
+RING = ("Annulus circumference (3D)", "A-P distance", "AL-PM distance")
+
+
+def _truth_lookup(leaf_truth, n: int = 200):
+    """KD-tree over the truth mid-sheet and the (s, t) of its points."""
+    g = np.linspace(0, 1, n)
+    S, T = np.meshgrid(g, g, indexing="ij")
+    return cKDTree(leaf_truth.mid_sheet(S.ravel(), T.ravel())), S.ravel(), T.ravel()
+
+
+def _compare(model, truth):
+    """Per leaflet: interior thickness RMS error and mid-sheet distance against the truth
+    at the nearest truth point, annulus arc distance (mm); ring measurement errors (%)."""
+    out = {}
+    for name, leaf in model.leaflets.items():
+        tr = truth.leaflets[name]
+        tree, S, T = _truth_lookup(tr)
+        s, t = np.meshgrid(np.linspace(0.1, 0.9, 12), np.linspace(0.1, 0.9, 24), indexing="ij")
+        m, _, thick = leaf.mid_sheet(s.ravel(), t.ravel())
+        d, j = tree.query(m)
+        err = thick - tr.thickness(S[j], T[j])
+        arc = cKDTree(tr.annulus_arc(2000)).query(leaf.annulus_curve)[0]
+        out[name] = {"thickness_rms_mm": float(np.sqrt(np.mean(err ** 2))), "mid_sheet_mm": float(np.median(d)),
+                     "annulus_mean_mm": float(arc.mean())}
+    meas, ref = model.measurements(), truth.ring_measurements()
+    ring = {k: 100.0 * (meas[k] / ref[k] - 1.0) for k in RING}
+    return out, ring
+
+
+@pytest.mark.parametrize("family", sorted(FAMILY))
+def test_closed_family_meshes(family):
+    """Every shape of the family at FE resolution (~5k triangles a leaflet), 0.05 mm noise
+    and a random rigid motion, with default settings."""
+    ph = make_closed_phantom(FAMILY[family], noise_mm=0.05, transform="random", seed=7, **resolution_for(5000))
+    model = mg.analyze(ph.leaflets, CHART)
+    per_leaf, ring = _compare(model, ph.truth)
+    print(f"\n{family}: ring error % {ring}\n  {per_leaf}\n  quality {model.quality}")
+    assert model.warnings == []
+    for name, q in model.quality.items():
+        assert q["folded_fraction"] < 0.005, name
+        assert q["reconstruction_mean_mm"] < 0.12, name
+        assert abs(q["thickness_check_median_mm"]) < 0.02, name
+    for name, d in per_leaf.items():
+        assert d["thickness_rms_mm"] < 0.05, name
+        assert d["mid_sheet_mm"] < 0.08, name
+        assert d["annulus_mean_mm"] < 0.15, name
+    assert abs(ring["Annulus circumference (3D)"]) < 1.5
+    assert abs(ring["A-P distance"]) < 1.0
+    assert abs(ring["AL-PM distance"]) < 1.5
+    # the joined ring's frame is the truth's (the valve axis, anterior along +y)
+    ring_curve, frame = model.annulus_ring()
+    assert frame[:, 2] @ ph.truth.frame[:, 2] > 0.995
+    assert frame[:, 1] @ ph.truth.frame[:, 1] > 0.99
+
+
+@pytest.mark.parametrize("family", ["default", "three_leaflet"])
+def test_closed_family_label_maps(family):
+    """The label-map route: leaflets voxelised at 0.5 mm, surfaces as the library makes
+    them from label maps, thickness within a tenth of a voxel."""
+    ph = make_closed_phantom(FAMILY[family])
+    image, labels = closed_phantom_labelmap(ph, spacing=0.5)
+    model = mg.analyze(imaging.label_surfaces(image, labels), CHART)
+    per_leaf, ring = _compare(model, ph.truth)
+    print(f"\n{family} label map: ring error % {ring}\n  {per_leaf}")
+    assert model.warnings == []
+    for name, d in per_leaf.items():
+        assert d["thickness_rms_mm"] < 0.1, name  # a voxel is 0.5 mm
+        assert d["annulus_mean_mm"] < 0.3, name
+    assert abs(ring["Annulus circumference (3D)"]) < 1.5
+    assert abs(ring["A-P distance"]) < 4.0
+    assert abs(ring["AL-PM distance"]) < 2.0
+
+
+def test_closed_valve_model_round_trip_and_measures(tmp_path):
+    ph = make_closed_phantom()
+    model = mg.analyze(ph.leaflets, CHART)
+    meas = model.measurements()
+    for name, leaf in model.leaflets.items():
+        tr = ph.truth.leaflets[name]
+        # anatomical length at the middle of the leaflet, along its mid-sheet
+        s = np.linspace(0, 1, 200)
+        truth_len = np.linalg.norm(np.diff(tr.mid_sheet(s, np.full_like(s, 0.5)), axis=0), axis=1).sum()
+        # the model's sheet stops a rim band (about a thickness) short of each rim
+        assert truth_len - 3.0 < meas[f"{name} Leaflet length (middle)"] <= truth_len + 0.2
+    model.save(tmp_path / "closed")
+    again = mg.ValveModel.load(tmp_path / "closed")
+    assert again.warnings == model.warnings and again.quality == model.quality
+    for k in RING:
+        assert again.measurements()[k] == pytest.approx(meas[k])
+    solid = again.closed_solid()
+    assert solid.is_closed() and solid.signed_volume() > 0
+
+
+def test_closed_valve_refusals():
+    ph = make_closed_phantom()
+    ant, post = ph.leaflets["anterior"], ph.leaflets["posterior"]
+    # one leaflet alone cannot be placed in a valve
+    from MitralGeomLib.leaflets import analyze_leaflets
+
+    with pytest.raises(mg.InputError, match="at least two leaflets"):
+        analyze_leaflets({"anterior": ant}, CHART)
+    # leaflets far apart: refused, or the self-check says so; never a quiet answer
+    far = post.copy()
+    far.points = far.points + np.array([0.0, -60.0, 0.0])
+    try:
+        model = mg.analyze({"anterior": ant, "posterior": far}, CHART)
+    except mg.MitralGeomError as exc:
+        assert str(exc)
+    else:
+        assert model.warnings
+    # an empty segment of a label map
+    image, labels = closed_phantom_labelmap(ph, spacing=0.5)
+    with pytest.raises(mg.MitralGeomError):
+        imaging.label_surfaces(image, {**labels, "missing": 9})
+
+
+def test_fused_closed_valve_is_refused_with_the_reason():
+    """Both leaflets of a closed valve voxelised into one label: one fused surface, which
+    no route can split into sides at the coaptation."""
+    ph = make_closed_phantom()
+    image, labels = closed_phantom_labelmap(ph, spacing=0.5)
+    import SimpleITK as sitk
+
+    fused = sitk.Cast(image > 0, sitk.sitkUInt8)
+    surface = imaging.label_surfaces(fused, {"valve": 1})["valve"]
+    with pytest.raises(mg.MitralGeomError) as info:
+        mg.analyze(surface)
+    print("\nfused:", info.value)
+    assert len(str(info.value)) > 40
+
+
+def test_mirrored_leaflet_trips_the_fidelity_check():
+    """A valve assembled wrongly (the posterior leaflet mirrored across the coaptation) is
+    refused or flagged."""
+    ph = make_closed_phantom()
+    wrong = ph.leaflets["posterior"].copy()
+    wrong.points = wrong.points * np.array([1.0, 1.0, -1.0])
+    wrong.faces = wrong.faces[:, ::-1].copy()
+    try:
+        model = mg.analyze({"anterior": ph.leaflets["anterior"], "posterior": wrong}, CHART)
+    except mg.MitralGeomError as exc:
+        print("\nmirrored: refused:", exc)
+        return
+    print("\nmirrored: warnings", model.warnings)
+    assert model.warnings
+
+
+def test_joined_leaflets_of_two_valves_are_flagged():
+    """Leaflets from two different valves (a small and a large one): flagged or refused."""
+    small = make_closed_phantom(FAMILY["small"])
+    large = make_closed_phantom(FAMILY["large"])
+    try:
+        model = mg.analyze({"anterior": small.leaflets["anterior"], "posterior": large.leaflets["posterior"]}, CHART)
+    except mg.MitralGeomError as exc:
+        print("\ntwo valves: refused:", exc)
+        return
+    print("\ntwo valves: warnings", model.warnings)
+    assert model.warnings
+
+
+def test_chart_route_is_deterministic():
+    ph = make_closed_phantom(noise_mm=0.05, seed=3)
+    a = mg.analyze(ph.leaflets, CHART).surfaces()["medial"]
+    b = mg.analyze(ph.leaflets, CHART).surfaces()["medial"]
+    assert np.array_equal(a.points, b.points)
+    assert np.array_equal(join_meshes([a]).faces, b.faces)
