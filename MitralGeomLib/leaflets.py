@@ -3,23 +3,30 @@
 For each leaflet (a closed thin solid):
 
 1. its two sides and its rim loop from its own sheet normals (`sheet.leaflet_sides`), the
-   rim moved to the tip of the rounded edge around it;
+   rim moved to the tip of the rounded edge around it (as the whole-valve route does, so
+   a valve given whole or apart has one annulus);
 2. at valve level, the valve axis from the leaflets' sides: the atrial sides of all
    leaflets together span the annulus, so their vector area (the integral of the normal)
-   lies along the valve axis, whatever the leaflets' folds;
+   lies along the valve axis whatever the leaflets' folds; which side of each leaflet is
+   atrial is the choice whose sum lies nearest the normal of the rims' best-fit plane;
 3. each rim loop split into the annulus arc and the free edge by anatomy: seen along the
    axis, the annulus is the valve's outer boundary. Per direction about the axis the
    outermost rim point of any leaflet is on the annulus; a leaflet's annulus arc is the
    longest run of its rim lying on that envelope, its ends the commissures, and the atrium
-   is the side of the ring away from the free edges;
-4. a chart (s, t) of the atrial side (`chart.harmonic_chart`): s = 0 annulus, 1 free
-   edge, t commissure to commissure, one-to-one by construction;
-5. the mid-sheet and thickness sampled side to side: each atrial vertex and its closest
-   point on the ventricular side give a medial point (their midpoint) and the thickness
-   (their distance), fitted over the chart as `chart.ChartField`s of the medial
-   coordinates in the valve frame and of the thickness;
+   is the side of the ring away from the free edges. The rest of the rim turns, at its
+   sharpest corners, from the commissural edges onto the free edge proper;
+4. a chart (s, t) of the atrial side less a band along the rim (where the sides curl into
+   the rounded edge and no longer pair across the leaflet): s = 0 annulus, 1 free edge,
+   t = 0 / 1 the commissural edges; a mean-value harmonic map onto the square with a
+   monotone boundary map, so one-to-one by construction (`chart.harmonic_chart`);
+5. the mid-sheet sampled side to side (each atrial vertex and its closest point on the
+   ventricular side: their midpoint) and fitted over the chart as `chart.ChartField`s of
+   its coordinates in the valve frame; the thickness from each side's offset from that
+   smooth mid-sheet along its normal, fitted side by side (a closest-point distance
+   between two rough sides runs thin);
 6. a self-check (`quality`): reconstructed sides against the input, folded chart
-   triangles, thickness against rays cast through the input along the medial normal.
+   triangles, thickness against rays cast through the input along the medial normal,
+   negative thickness, free edges above the annulus, commissures that do not meet.
 """
 
 from __future__ import annotations
@@ -327,6 +334,41 @@ def split_rims(curves: dict, axis: np.ndarray, tolerance_mm: float, bins: int = 
     return arcs, centre, axis, ring
 
 
+def meet_at_commissures(leaflets: dict, reach_mm: float) -> None:
+    """Cut neighbouring annulus arcs where they pass each other at a commissure.
+
+    Traced on the tips of the leaflets' rounded edges, two neighbouring arcs run a little
+    past each other round the commissure; joined as they are, the ring would double back
+    there. Within ``reach_mm`` of each pair of facing ends, both arcs are cut at their
+    closest pair of points (arcs that stop short of each other are left as they are).
+    """
+    names = list(leaflets)
+    for a_name in names:
+        for a_end in (0, -1):
+            arc_a = leaflets[a_name].annulus_curve
+            best = None
+            for b_name in names:
+                if b_name == a_name:
+                    continue
+                for b_end in (0, -1):
+                    d = float(np.linalg.norm(arc_a[a_end] - leaflets[b_name].annulus_curve[b_end]))
+                    if best is None or d < best[0]:
+                        best = (d, b_name, b_end)
+            if best is None or best[0] > reach_mm:
+                continue
+            _, b_name, b_end = best
+            arc_b = leaflets[b_name].annulus_curve
+            ia = np.flatnonzero(np.linalg.norm(arc_a - arc_a[a_end], axis=1) <= reach_mm)
+            ib = np.flatnonzero(np.linalg.norm(arc_b - arc_b[b_end], axis=1) <= reach_mm)
+            d = np.linalg.norm(arc_a[ia][:, None] - arc_b[ib][None], axis=2)
+            i, j = np.unravel_index(np.argmin(d), d.shape)
+            ka, kb = ia[i], ib[j]
+            leaflets[a_name].annulus_curve = arc_a[:ka + 1] if a_end == -1 else arc_a[ka:]
+            leaflets[b_name].annulus_curve = arc_b[:kb + 1] if b_end == -1 else arc_b[kb:]
+    for leaf in leaflets.values():
+        leaf.commissures = np.stack([leaf.annulus_curve[0], leaf.annulus_curve[-1]])
+
+
 def _valve_axis(sides: dict, rims: np.ndarray) -> np.ndarray:
     """Unit valve axis (sign not yet known) from the leaflets' side vector areas.
 
@@ -405,6 +447,7 @@ def analyze_leaflets(meshes: dict, settings, report=None, stage_reports: dict | 
         # where a leaflet prolapses; far above it, the leaflet is upside down or not of
         # this valve.
         leaflets[name].quality["free_edge_height_mm"] = float(np.mean(axes.to_local(leaflets[name].free_edge_curve)[:, 2]))
+    meet_at_commissures(leaflets, reach_mm=max(3.0, 3.0 * thickness))
     # Neighbouring leaflets meet at the commissures: each end of an annulus arc lies by
     # the nearest end of another leaflet's arc.
     ends = {n: l.commissures for n, l in leaflets.items()}
@@ -618,11 +661,6 @@ def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings, sta
         ventricular_offset = fit_chart_field(v_uv[inside, 0], v_uv[inside, 1], offset_v, v_weights, K, L, spec,
                                              _gap_samples)
         leaf.thickness = atrial_offset - ventricular_offset
-    # The rims were traced on the tip of the rounded edge; the leaflet's edge proper, where
-    # its mid-sheet ends, lies half a thickness inside it.
-    leaf.annulus_curve = smooth_arc(_mid_sheet_edge(leaf, leaf.annulus_curve), 0.75)
-    leaf.free_edge_curve = smooth_arc(_mid_sheet_edge(leaf, leaf.free_edge_curve), 0.75)
-    leaf.commissures = np.stack([leaf.annulus_curve[0], leaf.annulus_curve[-1]])
     leaf.partition = sides
     leaf.report = {"orders": [int(K), int(L)], "samples": int(len(idx)), "chart_folded_fraction": folded,
                    "rim_band_mm": band, "commissural_edges_mm": [float(_arclength(free[:corners[0] + 1])[-1]),
@@ -630,19 +668,6 @@ def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings, sta
     stage_reports[f"chart/{name}"] = leaf.report
     leaf.quality = leaflet_quality(leaf, sides.mesh, folded, settings)
     return leaf
-
-
-def _mid_sheet_edge(leaf: ChartLeaflet, tips: np.ndarray, n: int = 60) -> np.ndarray:
-    """Rim tip points moved half the local thickness back into the sheet: across the rim
-    (perpendicular to it, in the sheet's tangent plane), towards the model's mid-sheet."""
-    g = np.linspace(0, 1, n)
-    S, T = np.meshgrid(g, g, indexing="ij")
-    m, normal, thick = leaf.mid_sheet(S.ravel(), T.ravel())
-    _, j = cKDTree(m).query(tips)
-    across = np.cross(normal[j], np.gradient(tips, axis=0))
-    across /= np.maximum(np.linalg.norm(across, axis=1, keepdims=True), 1e-12)
-    across *= np.sign(np.einsum("ij,ij->i", across, m[j] - tips))[:, None]
-    return tips + 0.5 * np.maximum(thick[j], 0.0)[:, None] * across
 
 
 def straighten_ends(arc: np.ndarray, end_mm: float, fit_mm: float) -> np.ndarray:

@@ -22,6 +22,23 @@ def _truth_lookup(leaf_truth, n: int = 200):
     return cKDTree(leaf_truth.mid_sheet(S.ravel(), T.ravel())), S.ravel(), T.ravel()
 
 
+def _tip_arc(leaf_truth, n: int = 2000):
+    """The truth annulus arc as the package traces rims: on the tip of the leaflet's rounded
+    edge, half a thickness beyond the mid-sheet's edge."""
+    t = np.linspace(0, 1, n)
+    edge = leaf_truth.mid_sheet(np.zeros(n), t)
+    inward = leaf_truth.mid_sheet(np.full(n, 1e-3), t) - edge
+    inward /= np.linalg.norm(inward, axis=1, keepdims=True)
+    return edge - 0.5 * leaf_truth.thickness(np.zeros(n), t)[:, None] * inward
+
+
+def _truth_ring_measurements(truth):
+    from MitralGeomLib.measures import join_arcs, ring_measurements
+
+    ring = join_arcs([_tip_arc(truth.leaflets[n]) for n in truth.names], max_gap_fraction=0.25)
+    return ring_measurements(ring, truth.frame)
+
+
 def _compare(model, truth):
     """Per leaflet: interior thickness RMS error and mid-sheet distance against the truth
     at the nearest truth point, annulus arc distance (mm); ring measurement errors (%)."""
@@ -33,10 +50,10 @@ def _compare(model, truth):
         m, _, thick = leaf.mid_sheet(s.ravel(), t.ravel())
         d, j = tree.query(m)
         err = thick - tr.thickness(S[j], T[j])
-        arc = cKDTree(tr.annulus_arc(2000)).query(leaf.annulus_curve)[0]
+        arc = cKDTree(_tip_arc(tr)).query(leaf.annulus_curve)[0]
         out[name] = {"thickness_rms_mm": float(np.sqrt(np.mean(err ** 2))), "mid_sheet_mm": float(np.median(d)),
                      "annulus_mean_mm": float(arc.mean())}
-    meas, ref = model.measurements(), truth.ring_measurements()
+    meas, ref = model.measurements(), _truth_ring_measurements(truth)
     ring = {k: 100.0 * (meas[k] / ref[k] - 1.0) for k in RING}
     return out, ring
 

@@ -156,14 +156,10 @@ def test_open_phantom_apart_thickness_and_fidelity(open_apart):
 def test_open_phantom_apart_rims_and_ring(open_apart):
     _, model = open_apart
     truth = mg.make_phantom().truth
-    # the leaflet's edge proper: where its mid-sheet ends (half a thickness inside the
-    # rounded cap's tip)
-    w = np.linspace(-np.pi, np.pi, 4000)
-    e = truth.eta_annulus(w)
-    ann = 0.5 * (truth.surface_point("atrial", e, w) + truth.surface_point("ventricular", e, w))
+    ann = truth.rim_curve("annulus")  # on the tip of the rounded rim, as the package traces rims
     for name, leaf in model.leaflets.items():
         d = cKDTree(ann).query(leaf.annulus_curve)[0]
-        print(f"\n{name}: annulus arc to the truth mid-sheet edge: mean {d.mean():.3f}, max {d.max():.3f} mm")
+        print(f"\n{name}: annulus arc to the truth annulus: mean {d.mean():.3f}, max {d.max():.3f} mm")
         assert d.mean() < 0.2, name  # its arcs end at cut edges, not commissures
     m = model.measurements()
     ref = truth.measurements()
