@@ -28,7 +28,7 @@ from scipy.sparse.linalg import splu
 
 from .errors import FitError, InputError
 from .mesh import Mesh
-from .spectral import SpectralField, SpectralSettings, fit_field_and_trend
+from .spectral import SpectralField, SpectralFitter, SpectralSettings
 
 POLY_DEGREE = 3
 
@@ -174,29 +174,47 @@ class ChartField:
                    SpectralField(values[n_poly:].reshape(2 * K + 1, 2 * L + 1)))
 
 
+class ChartFitter:
+    """Fits of several fields at the same chart samples (s_i, t_i, w_i): the cosine modes
+    by the LASSO and the polynomial unpenalised, jointly (`spectral.SpectralFitter` with
+    the polynomial as its trend), on the chart mirrored to a period.
+
+    ``fill_gaps(s, t)``, if given, returns (s, t) of places where the chart has no sample;
+    they get pseudo-samples, at half a median sample's weight, whose value is a first
+    polynomial fit of each field there.
+    """
+
+    def __init__(self, s, t, weights, K: int, L: int, settings: SpectralSettings | None = None, fill_gaps=None):
+        s, t, w = (np.asarray(a, float).ravel() for a in (s, t, weights))
+        if len(s) < (POLY_DEGREE + 1) ** 2 * 2:
+            raise FitError(f"{len(s)} samples are too few for a leaflet field (need at least "
+                           f"{(POLY_DEGREE + 1) ** 2 * 2}); give a finer mesh.")
+        self.n = len(s)
+        self.design = _legendre_design(s, t)
+        self.sw = np.sqrt(w / w.sum())
+        gs, gt = fill_gaps(s, t) if fill_gaps is not None else (np.zeros(0), np.zeros(0))
+        self.gap_design = _legendre_design(gs, gt)
+        s, t = np.r_[s, gs], np.r_[t, gt]
+        w = np.r_[w, np.full(len(gs), 0.5 * float(np.median(w)))]
+        base = settings or SpectralSettings()
+        spec = SpectralSettings(K, L, base.lam, base.tol, base.max_iter, base.debias)
+        # mirrored copies: the even extension in both chart directions
+        eta = np.concatenate([0.5 * np.pi * s, -0.5 * np.pi * s] * 2)
+        omega = np.concatenate([np.pi * t, np.pi * t, -np.pi * t, -np.pi * t])
+        self.fitter = SpectralFitter(eta, omega, np.tile(w, 4), spec, trend=np.tile(_legendre_design(s, t), (4, 1)))
+
+    def fit(self, values) -> ChartField:
+        v = np.asarray(values, float).ravel()
+        if len(v) != self.n:
+            raise InputError(f"values must have one value per sample, got {len(v)} for {self.n} samples.")
+        if len(self.gap_design):
+            first = np.linalg.lstsq(self.design * self.sw[:, None], v * self.sw, rcond=None)[0]
+            v = np.r_[v, self.gap_design @ first]
+        cos, poly = self.fitter.fit(np.tile(v, 4))
+        return ChartField(poly, cos)
+
+
 def fit_chart_field(s, t, values, weights, K: int, L: int, settings: SpectralSettings | None = None,
                     fill_gaps=None) -> ChartField:
-    """Fit a `ChartField` to samples (s_i, t_i, v_i) with quadrature weights: the cosine
-    modes by the LASSO and the polynomial unpenalised, jointly (`spectral.fit_field_and_trend`).
-
-    ``fill_gaps(s, t, predict, weight)``, if given, returns extra samples (s, t, value,
-    weight) for where the chart has none, from a first polynomial fit ``predict(s, t)``.
-    """
-    s, t, v, w = (np.asarray(a, float).ravel() for a in (s, t, values, weights))
-    if len(v) < (POLY_DEGREE + 1) ** 2 * 2:
-        raise FitError(f"{len(v)} samples are too few for a leaflet field (need at least "
-                       f"{(POLY_DEGREE + 1) ** 2 * 2}); give a finer mesh.")
-    if fill_gaps is not None:
-        design = _legendre_design(s, t)
-        sw = np.sqrt(w / w.sum())
-        poly = np.linalg.lstsq(design * sw[:, None], v * sw, rcond=None)[0]
-        gs, gt, gv, gw = fill_gaps(s, t, lambda a, b: _legendre_design(a, b) @ poly, 0.5 * float(np.median(w)))
-        s, t, v, w = np.r_[s, gs], np.r_[t, gt], np.r_[v, gv], np.r_[w, gw]
-    base = settings or SpectralSettings()
-    spec = SpectralSettings(K, L, base.lam, base.tol, base.max_iter, base.debias)
-    # mirrored copies: the even extension in both chart directions
-    eta = np.concatenate([0.5 * np.pi * s, -0.5 * np.pi * s] * 2)
-    omega = np.concatenate([np.pi * t, np.pi * t, -np.pi * t, -np.pi * t])
-    cos, poly = fit_field_and_trend(eta, omega, np.tile(v, 4), np.tile(w, 4), spec,
-                                    trend=np.tile(_legendre_design(s, t), (4, 1)))
-    return ChartField(poly, cos)
+    """Fit one `ChartField` to samples (s_i, t_i, v_i) with quadrature weights (`ChartFitter`)."""
+    return ChartFitter(s, t, weights, K, L, settings, fill_gaps).fit(values)

@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .chart import ChartField, chart_orders, covered_orders, fit_chart_field, folded_fraction, harmonic_chart
+from .chart import ChartField, ChartFitter, chart_orders, covered_orders, folded_fraction, harmonic_chart
 from .closest import SurfaceLocator
 from .errors import InputError, MeshError
 from .measures import best_fit_plane, join_arcs, polyline_length
@@ -102,6 +102,8 @@ class ChartLeaflet:
         from .model import _level  # one level-of-detail rule for both routes
 
         medial = {k: f.with_cosine(_level(f.cosine, level)) for k, f in self.medial.items()}
+        if self.thickness is None:  # while the model is being fitted
+            return medial, None
         return medial, self.thickness.with_cosine(_level(self.thickness.cosine, level))
 
     def mid_sheet(self, s, t, level=None, h: float = 1e-4):
@@ -119,7 +121,7 @@ class ChartLeaflet:
         n = np.cross(ds, dt) * self.normal_sign
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
         R = self.axes.rotation
-        return self.axes.to_input(local), n @ R.T, thick.evaluate(s, t)
+        return self.axes.to_input(local), n @ R.T, None if thick is None else thick.evaluate(s, t)
 
     def surfaces(self, level=None, n_s: int = 40, n_t: int = 120) -> dict:
         """{"atrial", "ventricular", "medial"} meshes on an n_s x n_t chart grid (input
@@ -200,7 +202,8 @@ class ChartLeaflet:
 def _rim_curve(sides: LeafletSides) -> np.ndarray:
     """The rim loop moved onto the tip of the leaflet's rounded edge, evenly resampled."""
     mesh = sides.mesh
-    loop = smooth_curve(mesh.points[sides.rim], closed=True, harmonics=64)
+    # 720 points: a rim of 100 mm every 0.14 mm, finer than the noise the tip fit averages
+    loop = smooth_curve(mesh.points[sides.rim], closed=True, harmonics=64, n=720)
     vertex_normal = np.zeros((mesh.n_points, 3))
     for k in range(3):
         np.add.at(vertex_normal, mesh.faces[:, k], sides.sheet_normal)
@@ -270,7 +273,8 @@ def _close_gaps(mask: np.ndarray, max_gap: int) -> np.ndarray:
     return out
 
 
-def split_rims(curves: dict, axis: np.ndarray, tolerance_mm: float, bins: int = 180, arc_sigma_mm: float = 0.75):
+def split_rims(curves: dict, axis: np.ndarray, tolerance_mm: float, bins: int = 180, arc_sigma_mm: float = 0.75,
+               gap_mm: float = 5.0):
     """Annulus arc / free edge of each leaflet's rim loop from the valve's outer envelope.
 
     The envelope is taken about ``axis`` through the rim points' centre, then about the
@@ -306,7 +310,7 @@ def split_rims(curves: dict, axis: np.ndarray, tolerance_mm: float, bins: int = 
             ph, rr, hh = cyl(c)
             bb = ((ph + np.pi) / (2 * np.pi) * bins).astype(int) % bins
             on = np.hypot(R[bb] - rr, H[bb] - hh) <= tolerance_mm
-            on = _close_gaps(on, max(2, int(0.5 * len(c) / max(polyline_length(c), 1e-9))))
+            on = _close_gaps(on, max(2, int(gap_mm * len(c) / max(polyline_length(c), 1e-9))))
             runs = _runs(on)
             if not runs:
                 raise MeshError(f"no part of leaflet {name!r}'s rim lies on the valve's outer boundary: it does "
@@ -419,7 +423,8 @@ def analyze_leaflets(meshes: dict, settings, report=None, stage_reports: dict | 
     thickness = float(np.median([s.thickness_mm for s in sides.values()]))
     size = float(np.linalg.norm(np.ptp(np.vstack([m.points for m in meshes.values()]), axis=0)))
     tolerance = max(thickness, 0.01 * size)
-    arcs, centre, axis, ring = split_rims(curves, axis, tolerance)
+    # rims traced on voxel-stepped or noisy surfaces wander by about a thickness
+    arcs, centre, axis, ring = split_rims(curves, axis, tolerance, arc_sigma_mm=max(0.75, thickness))
     if settings.atrial_direction is None:
         # the atrium lies on the ring's side away from the free edges (they hang into the ventricle)
         free_mean = np.mean(np.vstack([f for _, f in arcs.values()]), axis=0)
@@ -566,17 +571,14 @@ def _chart_of_side(side: Mesh, annulus: np.ndarray, free: np.ndarray, corners=No
     return harmonic_chart(side, loop, uv), side
 
 
-def _gap_samples(s, t, predict, weight, grid: int = 48):
-    """Pseudo-samples where the chart has no samples (the band along the rim that is left
-    out, holes): the low-order part's value there, at a fraction of a sample's weight, so
-    the cosine modes are held where no data constrain them."""
+def _gaps(s, t, grid: int = 48):
+    """(s, t) of the cells of a grid over the chart with no sample near (holes, corners)."""
     g = (np.arange(grid) + 0.5) / grid
     S, T = np.meshgrid(g, g, indexing="ij")
     cells = np.stack([S.ravel(), T.ravel()], 1)
     d, _ = cKDTree(np.stack([s, t], 1)).query(cells)
     empty = d > 1.5 / grid
-    cs, ct = cells[empty, 0], cells[empty, 1]
-    return cs, ct, predict(cs, ct), np.full(len(cs), weight)
+    return cells[empty, 0], cells[empty, 1]
 
 
 def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings, stage_reports) -> ChartLeaflet:
@@ -605,7 +607,7 @@ def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings, sta
     # medial samples: atrial vertices paired with the ventricular side
     idx = np.arange(atrial.n_points)
     rng = np.random.default_rng(settings.seed)
-    max_samples = 40000
+    max_samples = 20000
     if len(idx) > max_samples:
         idx = np.sort(rng.choice(idx, max_samples, replace=False))
     if len(idx) < 64:
@@ -631,10 +633,12 @@ def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings, sta
         L = l_auto if L is None else L
     local = axes.to_local(med)
     spec = settings.spectral_settings(K, L)
-    medial = {k: fit_chart_field(s_, t_, local[:, j], weights, K, L, spec, _gap_samples)
-              for j, k in enumerate(MEDIAL)}
-    thickness = fit_chart_field(s_, t_, thick, weights, K, L, spec, _gap_samples)
-    leaf = ChartLeaflet(name, medial, thickness, axes, 1.0, annulus, free[corners[0]:corners[1] + 1],
+    # FISTA's support is settled long before 1e-6; the debiasing least squares on it then
+    # gives the same fields (measured on the closed-valve family) at a third of the cost
+    spec.tol = max(spec.tol, 1e-5)
+    atrial_fitter = ChartFitter(s_, t_, weights, K, L, spec, _gaps)
+    medial = {k: atrial_fitter.fit(local[:, j]) for j, k in enumerate(MEDIAL)}
+    leaf = ChartLeaflet(name, medial, None, axes, 1.0, annulus, free[corners[0]:corners[1] + 1],
                         np.stack([annulus[0], annulus[-1]]))
     # orient the medial normal towards the atrial side
     m, n, _ = leaf.mid_sheet(s_, t_)
@@ -653,14 +657,15 @@ def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings, sta
     foot = SurfaceLocator(atrial).query(vp)
     v_uv = np.einsum("ij,ijk->ik", foot.barycentric, uv[atrial.faces[foot.face]])
     inside = (foot.distance < 1.5 * np.median(thick)) & np.all((v_uv > 0) & (v_uv < 1), axis=1)
-    if inside.sum() >= 64:
-        mv, nv, _ = leaf.mid_sheet(v_uv[inside, 0], v_uv[inside, 1])
-        offset_v = np.einsum("ij,ij->i", vp[inside] - mv, nv)
-        v_weights = ventricular.vertex_areas()[v_idx][inside]
-        atrial_offset = fit_chart_field(s_, t_, offset_a, weights, K, L, spec, _gap_samples)
-        ventricular_offset = fit_chart_field(v_uv[inside, 0], v_uv[inside, 1], offset_v, v_weights, K, L, spec,
-                                             _gap_samples)
-        leaf.thickness = atrial_offset - ventricular_offset
+    if inside.sum() < 64:
+        raise MeshError(f"leaflet {name!r}: only {int(inside.sum())} vertices of its ventricular side lie across "
+                        "the leaflet from its atrial side; is it a thin leaflet with two sides?")
+    mv, nv, _ = leaf.mid_sheet(v_uv[inside, 0], v_uv[inside, 1])
+    offset_v = np.einsum("ij,ij->i", vp[inside] - mv, nv)
+    v_weights = ventricular.vertex_areas()[v_idx][inside]
+    atrial_offset = atrial_fitter.fit(offset_a)
+    ventricular_offset = ChartFitter(v_uv[inside, 0], v_uv[inside, 1], v_weights, K, L, spec, _gaps).fit(offset_v)
+    leaf.thickness = atrial_offset - ventricular_offset
     leaf.partition = sides
     leaf.report = {"orders": [int(K), int(L)], "samples": int(len(idx)), "chart_folded_fraction": folded,
                    "rim_band_mm": band, "commissural_edges_mm": [float(_arclength(free[:corners[0] + 1])[-1]),
@@ -698,8 +703,10 @@ def _ray_thickness(mesh: Mesh, points, normals, reach):
 
     from .mesh import to_vtk
 
+    # only the triangles the rays can reach, so the check costs little on a fine mesh
+    near = np.isfinite(cKDTree(points).query(mesh.face_centroids(), distance_upper_bound=float(np.max(reach)) + 1.0)[0])
     tree = vtkModifiedBSPTree()
-    tree.SetDataSet(to_vtk(mesh))
+    tree.SetDataSet(to_vtk(mesh.submesh(near)[0]))
     tree.BuildLocator()
     out = np.full(len(points), np.nan)
     hits = vtkPoints()

@@ -88,7 +88,7 @@ class Settings:
     n_omega: int = 240
     edge_mm: float | None = None
     single_sheet_thickness_mm: float | None = None
-    leaflet_model: str = "superquadric"
+    leaflet_model: str = "chart"
     chart_feature_mm: float = 1.5
     units: str = "mm"
     check_size: bool = True

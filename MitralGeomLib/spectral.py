@@ -279,10 +279,11 @@ class SpectralSettings:
 class ToeplitzNormal:
     """``A^H W A`` and ``A^H W d`` for samples at (u, omega), applied with FFTs only."""
 
-    def __init__(self, u, omega, weights, K, L, data=None):
+    def __init__(self, u, omega, weights, K, L):
         from scipy import fft as sfft
 
         self.K, self.L = K, L
+        self.u, self.omega, self.w = u, omega, weights
         self.shape = (2 * K + 1, 2 * L + 1)
         # Any size >= (4K+2, 4L+2) embeds the linear convolution; take FFT-friendly ones.
         self.fft_shape = (sfft.next_fast_len(4 * K + 2), sfft.next_fast_len(4 * L + 2))
@@ -295,8 +296,6 @@ class ToeplitzNormal:
         self.kernel_hat = sfft.fft2(emb)
         # Zero outside the four corner blocks that `_embed` rewrites on every application.
         self._buffer = np.zeros(self.fft_shape, np.complex128)
-        self.rhs = None if data is None else _nufft1(u, omega, (weights * data).astype(np.complex128), self.shape)
-        self.data_energy = None if data is None else float(np.sum(weights * data ** 2))
 
     def _embed(self, c: np.ndarray) -> np.ndarray:
         """c on the (4K+2) x (4L+2) grid: mode k at index k mod N, in four corner blocks."""
@@ -320,6 +319,12 @@ class ToeplitzNormal:
         res[:K, :L] = out[n1 - K:, n2 - L:]
         return res
 
+    def bind(self, data) -> "BoundNormal":
+        """This operator with the data vector d (its own samples and weights)."""
+        d = np.asarray(data, float)
+        return BoundNormal(self, _nufft1(self.u, self.omega, (self.w * d).astype(np.complex128), self.shape),
+                           float(np.sum(self.w * d ** 2)))
+
     def objective_data(self, c: np.ndarray, Gc: np.ndarray | None = None) -> float:
         """1/2 sum w |Ac - d|^2 from the normal operator alone."""
         Gc = self.apply(c) if Gc is None else Gc
@@ -329,11 +334,9 @@ class ToeplitzNormal:
 class DirectNormal:
     """The same operator with two NUFFTs per application (the baseline of the benchmark)."""
 
-    def __init__(self, u, omega, weights, K, L, data=None):
+    def __init__(self, u, omega, weights, K, L):
         self.u, self.omega, self.w = u, omega, weights
         self.shape = (2 * K + 1, 2 * L + 1)
-        self.rhs = None if data is None else _nufft1(u, omega, (weights * data).astype(np.complex128), self.shape)
-        self.data_energy = None if data is None else float(np.sum(weights * data ** 2))
 
     def apply(self, c):
         return _nufft1(self.u, self.omega, self.w * _nufft2(self.u, self.omega, c), self.shape)
@@ -349,27 +352,44 @@ class TrendProjectedNormal:
     operator plus a rank-m correction, so each iteration costs m extra dot products.
     """
 
-    def __init__(self, op, u, omega, weights, design, data):
+    def __init__(self, op, u, omega, weights, design):
         self.op = op
         self.shape = op.shape
-        self.U = np.stack([_nufft1(u, omega, (weights * col).astype(np.complex128), op.shape) for col in design.T])
-        self.G = (design * weights[:, None]).T @ design
-        self.b = (design * weights[:, None]).T @ data
-        self.G_inv_b = np.linalg.solve(self.G, self.b)
-        self.rhs = op.rhs - np.tensordot(self.G_inv_b, self.U, axes=1)
-        self.data_energy = op.data_energy - float(self.b @ self.G_inv_b)
+        self.weights = weights
+        self.design = design
+        # U as an (m, modes) matrix (one NUFFT of all columns), its conjugate for U^H c
+        self.U = _nufft1(u, omega, (weights[None, :] * design.T).astype(np.complex128), op.shape).reshape(
+            design.shape[1], -1)
+        self.U_conj = np.conj(self.U)
+        self.G_inv = np.linalg.inv((design * weights[:, None]).T @ design)
 
     def _Uh(self, c):
-        return np.real(np.einsum("mkl,kl->m", np.conj(self.U), c))
+        return np.real(self.U_conj @ c.ravel())
 
     def apply(self, c):
-        return self.op.apply(c) - np.tensordot(np.linalg.solve(self.G, self._Uh(c)), self.U, axes=1)
+        return self.op.apply(c) - ((self.G_inv @ self._Uh(c)) @ self.U).reshape(self.shape)
 
-    def trend(self, c) -> np.ndarray:
-        """The trend coefficients p that go with c."""
-        return np.linalg.solve(self.G, self.b - self._Uh(c))
+    def bind(self, data) -> "BoundNormal":
+        inner = self.op.bind(data)
+        b = (self.design * self.weights[:, None]).T @ data
+        G_inv_b = self.G_inv @ b
+        bound = BoundNormal(self, inner.rhs - (G_inv_b @ self.U).reshape(self.shape),
+                            inner.data_energy - float(b @ G_inv_b))
+        bound.trend = lambda c: self.G_inv @ (b - self._Uh(c))
+        return bound
+
+
+class BoundNormal:
+    """A normal operator with one data vector: its right-hand side A^H W d and energy."""
+
+    def __init__(self, base, rhs, data_energy):
+        self.base, self.shape, self.rhs, self.data_energy = base, base.shape, rhs, data_energy
+
+    def apply(self, c):
+        return self.base.apply(c)
 
     objective_data = ToeplitzNormal.objective_data
+    bind = ToeplitzNormal.bind
 
 
 def _power_iteration(op, shape, iters: int = 60, seed: int = 0) -> float:
@@ -479,52 +499,74 @@ def fit_field_and_trend(eta, omega, values, weights=None, settings: SpectralSett
     FitError / InputError
         Fewer samples than free coefficients (with a suggested K, L), NaN samples, no samples.
     """
-    s = settings or SpectralSettings()
-    eta = np.asarray(eta, float).ravel()
-    omega = np.asarray(omega, float).ravel()
-    d = np.asarray(values, float).ravel()
-    n = len(d)
-    if n == 0:
-        raise InputError("no samples to fit: the side is empty (check the partition).")
-    if not (len(eta) == len(omega) == n):
-        raise InputError(f"eta, omega and values must have the same length, got {len(eta)}, {len(omega)}, {n}.")
-    w = np.ones(n) if weights is None else np.asarray(weights, float).ravel()
-    bad = ~(np.isfinite(eta) & np.isfinite(omega) & np.isfinite(d) & np.isfinite(w))
-    if bad.any():
-        raise InputError(f"{int(bad.sum())} sample(s) have NaN or infinite values; drop them before fitting.")
-    if (w < 0).any() or w.sum() <= 0:
-        raise InputError("weights must be non-negative and not all zero.")
-    free = (2 * s.K + 1) * (2 * s.L + 1)
-    if n < free:
-        k_fit = max(0, int(np.sqrt(n / 8.0) / 2))
-        raise FitError(f"{n} samples are fewer than the {free} free coefficients of K={s.K}, L={s.L}; "
-                       f"use smaller orders (e.g. K={k_fit}, L={2 * k_fit}) or a finer mesh.")
-    t0 = time.perf_counter()
-    wn = w / w.sum()
-    u = 2.0 * eta
-    if np.abs(u).max() > np.pi + 1e-9:
-        raise InputError("eta must lie in [-pi/2, pi/2].")
-    w_om = _wrap(omega)
-    op_cls = {"toeplitz": ToeplitzNormal, "direct": DirectNormal}.get(method)
-    if op_cls is None:
-        raise InputError(f"unknown method {method!r}; use 'toeplitz' or 'direct'.")
-    op = op_cls(u, w_om, wn, s.K, s.L, data=d)
-    if trend is not None:
-        trend = np.asarray(trend, float).reshape(n, -1)
-        op = TrendProjectedNormal(op, u, w_om, wn, trend, d)
-    start = None if warm_start is None else warm_start.resized(s.K, s.L).coefficients
-    c, iters, converged, Lmax = fista(op, s, start)
-    if s.debias:
-        c = _debias(op, c)
-    Gc = op.apply(c)
-    data_term = op.objective_data(c, Gc)
-    rms = float(np.sqrt(max(2.0 * data_term, 0.0)))
-    report = SolverReport(iters, converged, data_term + s.lam * float(np.abs(c).sum()),
-                          int(np.count_nonzero(np.abs(c) > 0)), free, rms, 1.0 / Lmax, Lmax,
-                          time.perf_counter() - t0, n, method)
-    log.info("spectral fit: %d samples, K=%d L=%d, %d iterations, %d nonzeros, rms %.4f mm",
-             n, s.K, s.L, iters, report.nonzeros, rms)
-    return SpectralField(c, report), (op.trend(c) if trend is not None else None)
+    return SpectralFitter(eta, omega, weights, settings, method, trend).fit(values, warm_start)
+
+
+class SpectralFitter:
+    """Fits of several fields at the same samples (see `fit_field_and_trend`): the normal
+    operator, its trend correction and its Lipschitz constant are built once."""
+
+    def __init__(self, eta, omega, weights=None, settings: SpectralSettings | None = None,
+                 method: str = "toeplitz", trend: np.ndarray | None = None):
+        s = self.settings = settings or SpectralSettings()
+        eta = np.asarray(eta, float).ravel()
+        omega = np.asarray(omega, float).ravel()
+        n = self.n = len(eta)
+        if n == 0:
+            raise InputError("no samples to fit: the side is empty (check the partition).")
+        if len(omega) != n:
+            raise InputError(f"eta and omega must have the same length, got {len(eta)} and {len(omega)}.")
+        w = np.ones(n) if weights is None else np.asarray(weights, float).ravel()
+        if len(w) != n:
+            raise InputError(f"weights must have one value per sample, got {len(w)} for {n} samples.")
+        bad = ~(np.isfinite(eta) & np.isfinite(omega) & np.isfinite(w))
+        if bad.any():
+            raise InputError(f"{int(bad.sum())} sample(s) have NaN or infinite values; drop them before fitting.")
+        if (w < 0).any() or w.sum() <= 0:
+            raise InputError("weights must be non-negative and not all zero.")
+        self.free = (2 * s.K + 1) * (2 * s.L + 1)
+        if n < self.free:
+            k_fit = max(0, int(np.sqrt(n / 8.0) / 2))
+            raise FitError(f"{n} samples are fewer than the {self.free} free coefficients of K={s.K}, L={s.L}; "
+                           f"use smaller orders (e.g. K={k_fit}, L={2 * k_fit}) or a finer mesh.")
+        u = 2.0 * eta
+        if np.abs(u).max() > np.pi + 1e-9:
+            raise InputError("eta must lie in [-pi/2, pi/2].")
+        op_cls = {"toeplitz": ToeplitzNormal, "direct": DirectNormal}.get(method)
+        if op_cls is None:
+            raise InputError(f"unknown method {method!r}; use 'toeplitz' or 'direct'.")
+        self.method = method
+        wn = w / w.sum()
+        w_om = _wrap(omega)
+        self.op = op_cls(u, w_om, wn, s.K, s.L)
+        self.has_trend = trend is not None
+        if self.has_trend:
+            self.op = TrendProjectedNormal(self.op, u, w_om, wn, np.asarray(trend, float).reshape(n, -1))
+        self.lipschitz = None
+
+    def fit(self, values, warm_start: "SpectralField | None" = None) -> tuple[SpectralField, np.ndarray | None]:
+        s = self.settings
+        d = np.asarray(values, float).ravel()
+        if len(d) != self.n:
+            raise InputError(f"values must have one value per sample, got {len(d)} for {self.n} samples.")
+        if not np.isfinite(d).all():
+            raise InputError(f"{int((~np.isfinite(d)).sum())} sample value(s) are NaN or infinite; drop them first.")
+        t0 = time.perf_counter()
+        op = self.op.bind(d)
+        if self.lipschitz is None:
+            self.lipschitz = _power_iteration(op, op.shape)
+        start = None if warm_start is None else warm_start.resized(s.K, s.L).coefficients
+        c, iters, converged, Lmax = fista(op, s, start, self.lipschitz)
+        if s.debias:
+            c = _debias(op, c)
+        data_term = op.objective_data(c, op.apply(c))
+        rms = float(np.sqrt(max(2.0 * data_term, 0.0)))
+        report = SolverReport(iters, converged, data_term + s.lam * float(np.abs(c).sum()),
+                              int(np.count_nonzero(np.abs(c) > 0)), self.free, rms, 1.0 / Lmax, Lmax,
+                              time.perf_counter() - t0, self.n, self.method)
+        log.info("spectral fit: %d samples, K=%d L=%d, %d iterations, %d nonzeros, rms %.4f mm",
+                 self.n, s.K, s.L, iters, report.nonzeros, rms)
+        return SpectralField(c, report), (op.trend(c) if self.has_trend else None)
 
 
 # ============================================================ boundaries
