@@ -499,6 +499,12 @@ class MitralGeomWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
             self.ui.statusLabel.text = _("Analysis cancelled; the scene is unchanged.")
         else:
             self.ui.statusLabel.text = _("Results in folder '{name}'.").format(name=p.resultName)
+            warnings = self.logic.lastWarnings
+            if warnings:
+                # the result failed its own check: say so, it is not to be trusted as it is
+                self.ui.statusLabel.text = _("Results in folder '{name}', with warnings.").format(name=p.resultName)
+                slicer.util.warningDisplay("\n\n".join(warnings),
+                                           windowTitle=_("The analysis failed its self-check"))
 
     def onApplyLevel(self) -> None:
         p = self._parameterNode
@@ -547,6 +553,7 @@ class MitralGeomLogic(ScriptedLoadableModuleLogic):
     def __init__(self) -> None:
         ScriptedLoadableModuleLogic.__init__(self)
         self.population = None
+        self.lastWarnings = []  # the self-check's sentences for the last analysis
 
     def getParameterNode(self):
         return MitralGeomParameterNode(super().getParameterNode())
@@ -737,6 +744,7 @@ class MitralGeomLogic(ScriptedLoadableModuleLogic):
         import MitralGeomLib as mg
         from MitralGeomLib import mrml
 
+        self.lastWarnings = []
         if inputNode is None:
             raise ValueError(_("Choose a segmentation or a model to analyse."))
         missing = missingRequirements()
@@ -758,6 +766,9 @@ class MitralGeomLogic(ScriptedLoadableModuleLogic):
         mrml.model_to_scene(slicer.mrmlScene, model, resultName)
         mrml.store_model(slicer.mrmlScene, model, resultName)
         logging.info("MitralGeom: %s analysed into '%s'", inputNode.GetName(), resultName)
+        self.lastWarnings = list(model.warnings)
+        for warning in self.lastWarnings:
+            logging.warning("MitralGeom self-check: %s", warning)
         return resultName
 
     def updateLevel(self, resultName: str, level: float):

@@ -123,34 +123,54 @@ class ChartLeaflet:
         R = self.axes.rotation
         return self.axes.to_input(local), n @ R.T, None if thick is None else thick.evaluate(s, t)
 
-    def surfaces(self, level=None, n_s: int = 40, n_t: int = 120) -> dict:
-        """{"atrial", "ventricular", "medial"} meshes on an n_s x n_t chart grid (input
-        coordinates); medial point data ``thickness`` (mm), ``s``, ``t``."""
+    def medial_grid(self, level=None, n_s: int = 40, n_t: int = 120):
+        """The mid-sheet on an n_s x n_t chart grid with the rims as an extra first and last
+        row: (points, normals, thickness, s, t, rim) arrays of shape (n_s + 2, n_t, ...).
+
+        The chart stops a band short of the rims (see the module docstring); the rim rows
+        join it to the annulus and free-edge curves, with the thickness and normal of the
+        row next to them, so shells and FE node sets reach the rims.
+        """
         s = np.linspace(0.0, 1.0, n_s)
         t = np.linspace(0.0, 1.0, n_t)
         S, T = np.meshgrid(s, t, indexing="ij")
         m, n, thick = self.mid_sheet(S.ravel(), T.ravel(), level)
-        faces = grid_faces(n_s, n_t)
+        m, n, thick = m.reshape(n_s, n_t, 3), n.reshape(n_s, n_t, 3), thick.reshape(n_s, n_t)
+        rims = [_at_fractions(c, t)[None] for c in (self.annulus_curve, self.free_edge_curve)]
+        points = np.concatenate([rims[0], m, rims[1]])
+        normals = np.concatenate([n[:1], n, n[-1:]])
+        thickness = np.concatenate([thick[:1], thick, thick[-1:]])
+        S = np.concatenate([S[:1], S, S[-1:]])
+        T = np.concatenate([T[:1], T, T[-1:]])
+        rim = np.zeros(S.shape, np.int8)
+        rim[0], rim[-1] = 1, 1
+        return points, normals, thickness, S, T, rim
+
+    def surfaces(self, level=None, n_s: int = 40, n_t: int = 120) -> dict:
+        """{"atrial", "ventricular", "medial"} meshes on an n_s x n_t chart grid plus the rim
+        rows (`medial_grid`), input coordinates; point data ``s``, ``t``, ``rim`` (1 on the
+        rim rows), and on the medial ``thickness`` (mm)."""
+        m, n, thick, S, T, rim = (a.reshape(-1, *a.shape[2:]) for a in self.medial_grid(level, n_s, n_t))
+        faces = grid_faces(n_s + 2, n_t)
         out = {}
         for name, sign in (("atrial", 0.5), ("ventricular", -0.5), ("medial", 0.0)):
-            f = faces
             pts = m + sign * thick[:, None] * n
-            mesh = Mesh(pts, f)
+            mesh = Mesh(pts, faces)
             # outward: the atrial side along +n, the ventricular along -n, the medial with +n
-            probe = np.einsum("ij,ij->i", mesh.face_normals(), n[f[:, 0]])
+            probe = np.einsum("ij,ij->i", mesh.face_normals(), n[faces[:, 0]])
             if (probe.mean() < 0) != (sign < 0):
-                mesh = Mesh(pts, f[:, ::-1].copy())
-            mesh.point_data.update({"s": S.ravel(), "t": T.ravel()})
+                mesh = Mesh(pts, faces[:, ::-1].copy())
+            mesh.point_data.update({"s": S, "t": T, "rim": rim})
             out[name] = mesh
         out["medial"].point_data["thickness"] = thick
         return out
 
     def solid(self, level=None, n_s: int = 40, n_t: int = 120) -> Mesh:
-        """Both sides joined along the chart's edges into one closed solid."""
+        """Both sides joined along their edges into one closed solid."""
         surf = self.surfaces(level, n_s, n_t)
         a, v = surf["atrial"], surf["ventricular"]
         n = a.n_points
-        idx = np.arange(n_s * n_t).reshape(n_s, n_t)
+        idx = np.arange(n).reshape(n_s + 2, n_t)
         ring = np.concatenate([idx[0, :], idx[1:, -1], idx[-1, -2::-1], idx[-2:0:-1, 0]])
         nxt = np.roll(ring, -1)
         strip = np.concatenate([np.stack([ring, nxt, nxt + n], 1), np.stack([ring, nxt + n, ring + n], 1)])
@@ -161,14 +181,13 @@ class ChartLeaflet:
         return solid
 
     def leaflet_length(self, t=None, n_s: int = 80) -> float:
-        """Length (mm) along the mid-sheet from annulus (s = 0) to free edge (s = 1), at
-        chart position ``t`` (0.5: the leaflet's middle, A2 / P2 on a mitral valve) or
-        the mean over t in [0.1, 0.9]."""
-        ts = np.array([t]) if t is not None else np.linspace(0.1, 0.9, 17)
-        S, T = np.meshgrid(np.linspace(0, 1, n_s), ts, indexing="ij")
-        m, _, _ = self.mid_sheet(S.ravel(), T.ravel())
-        m = m.reshape(n_s, len(ts), 3)
-        return float(np.linalg.norm(np.diff(m, axis=0), axis=-1).sum(axis=0).mean())
+        """Length (mm) along the mid-sheet from the annulus to the free edge, at chart
+        position ``t`` (0.5: the leaflet's middle, A2 / P2 on a mitral valve) or the mean
+        over t in [0.1, 0.9]."""
+        m = self.medial_grid(None, n_s, 81)[0]
+        lengths = np.linalg.norm(np.diff(m, axis=0), axis=-1).sum(axis=0)
+        g = np.linspace(0, 1, 81)
+        return float(np.interp(t, g, lengths)) if t is not None else float(lengths[(g >= 0.1) & (g <= 0.9)].mean())
 
     # ------------------------------------------------------------- saving
     def document(self) -> dict:
@@ -229,6 +248,13 @@ def _rim_curve(sides: LeafletSides) -> np.ndarray:
     return smooth_curve(tips, closed=True, harmonics=64)
 
 
+def _at_fractions(curve: np.ndarray, fractions) -> np.ndarray:
+    """Points of an open curve at the given fractions of its arc length."""
+    f = _arclength(curve)
+    f = f / max(f[-1], 1e-12)
+    return np.stack([np.interp(fractions, f, curve[:, k]) for k in range(3)], 1)
+
+
 def smooth_arc(curve: np.ndarray, sigma_mm: float) -> np.ndarray:
     """An open curve resampled evenly and Gaussian-smoothed along its arc length, its ends
     kept (odd reflection about them), so that the jitter of a rim traced on mesh
@@ -264,12 +290,14 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return [((s + first) % n, e - s) for s, e in zip(starts, ends)]
 
 
-def _close_gaps(mask: np.ndarray, max_gap: int) -> np.ndarray:
-    """Fill circular runs of False no longer than ``max_gap`` (noise on the envelope)."""
+def _close_gaps(mask: np.ndarray, max_gap: int, allowed: np.ndarray) -> np.ndarray:
+    """Fill circular runs of False no longer than ``max_gap`` that lie wholly where
+    ``allowed`` (a rim that wanders off the envelope and back, not one that leaves it)."""
     out = mask.copy()
     for start, length in _runs(~mask):
-        if length <= max_gap and length < len(mask):
-            out[(start + np.arange(length)) % len(mask)] = True
+        idx = (start + np.arange(length)) % len(mask)
+        if length <= max_gap and length < len(mask) and allowed[idx].all():
+            out[idx] = True
     return out
 
 
@@ -309,8 +337,9 @@ def split_rims(curves: dict, axis: np.ndarray, tolerance_mm: float, bins: int = 
         for name, c in curves.items():
             ph, rr, hh = cyl(c)
             bb = ((ph + np.pi) / (2 * np.pi) * bins).astype(int) % bins
-            on = np.hypot(R[bb] - rr, H[bb] - hh) <= tolerance_mm
-            on = _close_gaps(on, max(2, int(gap_mm * len(c) / max(polyline_length(c), 1e-9))))
+            off = np.hypot(R[bb] - rr, H[bb] - hh)
+            on = _close_gaps(off <= tolerance_mm, max(2, int(gap_mm * len(c) / max(polyline_length(c), 1e-9))),
+                             off <= 3.0 * tolerance_mm)
             runs = _runs(on)
             if not runs:
                 raise MeshError(f"no part of leaflet {name!r}'s rim lies on the valve's outer boundary: it does "
@@ -727,7 +756,9 @@ def leaflet_quality(leaf: ChartLeaflet, mesh: Mesh, folded: float, settings, n_c
     """Self-check of one leaflet's model against its input surface (mm)."""
     surf = leaf.surfaces(None, 40, 80)
     locator = SurfaceLocator(mesh)
-    d = np.concatenate([locator.query(surf[side].points).distance for side in ("atrial", "ventricular")])
+    # the chart's own surfaces (the rim rows stand a rounded edge in for a shell's end)
+    d = np.concatenate([locator.query(surf[side].points[surf[side].point_data["rim"] == 0]).distance
+                        for side in ("atrial", "ventricular")])
     rng = np.random.default_rng(0)
     s = rng.uniform(0.1, 0.9, n_check)
     t = rng.uniform(0.1, 0.9, n_check)

@@ -274,6 +274,22 @@ def update_table_node(node, columns: dict):
     return node
 
 
+def _eta_band(model) -> tuple[float, float]:
+    """The eta range of the leaflets on the superquadric (to draw it): from the rims' series
+    over the superquadric, or from the rims projected on it for leaflets over charts."""
+    lo, hi = [], []
+    w = np.linspace(-np.pi, np.pi, 90)
+    for leaf in model.leaflets.values():
+        if hasattr(leaf, "free_edge") and callable(leaf.free_edge):
+            lo.append(float(leaf.free_edge(w).min()))
+            hi.append(float(leaf.annulus(w).max()))
+        else:
+            eta = model.superquadric.project(np.vstack([leaf.annulus_curve, leaf.free_edge_curve])).eta
+            lo.append(float(eta.min()))
+            hi.append(float(eta.max()))
+    return min(lo), max(hi)
+
+
 def model_to_scene(scene, model, folder_name: str = "Mitral valve", level=None) -> dict:
     """Write a `ValveModel` into one subject-hierarchy folder; returns {role: node}.
 
@@ -283,8 +299,7 @@ def model_to_scene(scene, model, folder_name: str = "Mitral valve", level=None) 
     nodes = {}
     surfaces = model.surfaces(level)
     sq = model.superquadric
-    lo = min(float(l.free_edge(np.linspace(-np.pi, np.pi, 90)).min()) for l in model.leaflets.values())
-    hi = max(float(l.annulus(np.linspace(-np.pi, np.pi, 90)).max()) for l in model.leaflets.values())
+    lo, hi = _eta_band(model)
     band = sq.surface((lo - 0.05, hi + 0.05), n_eta=24, n_omega=96)
     nodes["superquadric"] = update_model_node(_child_node_by_name(scene, sh, folder, "vtkMRMLModelNode", ROLES["superquadric"]), band)
     for role in ("atrial", "ventricular"):
@@ -294,9 +309,9 @@ def model_to_scene(scene, model, folder_name: str = "Mitral valve", level=None) 
     nodes["medial"] = update_model_node(_child_node_by_name(scene, sh, folder, "vtkMRMLModelNode", ROLES["medial"]),
                                         surfaces["medial"], "thickness", "vtkMRMLColorTableNodeFileViridis.txt",
                                         (float(np.floor(10 * t.min()) / 10), float(np.ceil(10 * t.max()) / 10)))
-    leaf = model._main
+    leaf = model.leaflets[next(iter(model.leaflets))]
     ring = model.annulus_ring()
-    closed = bool(np.isclose(np.ptp(leaf.omega_range), 2 * np.pi))
+    closed = bool(np.isclose(np.ptp(getattr(leaf, "omega_range", (0.0, 0.0))), 2 * np.pi))
     # the whole annulus when there is one (leaflets given apart: their annulus parts joined)
     for role, curve, is_closed in (("annulus", ring[0] if ring is not None else leaf.annulus_curve, ring is not None),
                                    ("free_edge", leaf.free_edge_curve, closed)):
@@ -307,18 +322,24 @@ def model_to_scene(scene, model, folder_name: str = "Mitral valve", level=None) 
         nodes["landmarks"] = update_point_list_node(
             _child_node_by_name(scene, sh, folder, "vtkMRMLMarkupsFiducialNode", ROLES["landmarks"]), landmarks)
     meas = model.measurements()
+    rows = [(k, v, model.units(k)) for k, v in meas.items()]
+    # the self-check of leaflets modelled over charts, beside the numbers it vouches for
+    rows += [(f"Self-check {name}: {key}", float(value), "mm" if key.endswith("_mm") else "")
+             for name, q in model.quality.items() for key, value in q.items()]
     nodes["measurements"] = update_table_node(
         _child_node_by_name(scene, sh, folder, "vtkMRMLTableNode", ROLES["measurements"]),
-        {"Metric": list(meas), "Value": [meas[k] for k in meas], "Unit": [model.units(k) for k in meas]})
+        {"Metric": [r[0] for r in rows], "Value": [r[1] for r in rows], "Unit": [r[2] for r in rows]})
     params = sq.parameters()
     keys = ["a1", "a2", "a3", "e1", "e2", "theta", "x0", "y0", "z0"]
     nodes["parameters"] = update_table_node(
         _child_node_by_name(scene, sh, folder, "vtkMRMLTableNode", ROLES["parameters"]),
         {"Parameter": keys, "Value": [params[k] for k in keys],
          "Unit": ["mm", "mm", "mm", "", "", "rad", "mm", "mm", "mm"]})
-    # power spectrum of the atrial field, by omega order (summed over the eta order)
-    p = np.abs(leaf.atrial.coefficients) ** 2
-    _, l = leaf.atrial.mode_numbers()
+    # power spectrum of the atrial field, by omega order (summed over the eta order); of the
+    # thickness field's cosines, by order across, for a leaflet over its chart
+    spectral = leaf.atrial if hasattr(leaf, "atrial") else leaf.thickness.cosine
+    p = np.abs(spectral.coefficients) ** 2
+    _, l = spectral.mode_numbers()
     per_l = p.sum(axis=0)
     db = 10 * np.log10(np.maximum(per_l / per_l.max(), 1e-12))
     table = update_table_node(_child_node_by_name(scene, sh, folder, "vtkMRMLTableNode", ROLES["spectrum_table"]),

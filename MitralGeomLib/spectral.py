@@ -342,6 +342,7 @@ class DirectNormal:
         return _nufft1(self.u, self.omega, self.w * _nufft2(self.u, self.omega, c), self.shape)
 
     objective_data = ToeplitzNormal.objective_data
+    bind = ToeplitzNormal.bind
 
 
 class TrendProjectedNormal:
@@ -389,7 +390,6 @@ class BoundNormal:
         return self.base.apply(c)
 
     objective_data = ToeplitzNormal.objective_data
-    bind = ToeplitzNormal.bind
 
 
 def _power_iteration(op, shape, iters: int = 60, seed: int = 0) -> float:

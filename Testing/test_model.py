@@ -56,7 +56,8 @@ def test_two_leaflets_agree_with_the_whole(clean_model, tmp_path):
     ph, whole = clean_model
     a = mg.make_phantom(leaflet="anterior")
     p = mg.make_phantom(leaflet="posterior")
-    two = analyze({"anterior": a.mesh, "posterior": p.mesh})
+    # the route over the shared superquadric (leaflets over charts: test_leaflets.py)
+    two = analyze({"anterior": a.mesh, "posterior": p.mesh}, Settings(leaflet_model="superquadric"))
     assert set(two.leaflets) == {"anterior", "posterior"}
     assert all(l.kind == "leaflet" for l in two.leaflets.values())
     # the valve's leaflet areas are the leaflets' own
@@ -260,7 +261,9 @@ def test_cli_analyze_with_leaflets_and_level(tmp_path):
     full = mg.read_mesh(out / "anterior_medial.vtp")
     low = mg.read_mesh(out / "level_0.99" / "anterior_medial.vtp")
     assert low.n_points == full.n_points and not np.allclose(low.points, full.points)
-    assert np.abs(low.points - full.points).max() < 0.5  # 99% of the power: a close surface
+    # 99% of the power of each field's cosines: a close surface (the chart's medial
+    # coordinates carry more power than a deviation from the superquadric)
+    assert np.abs(low.points - full.points).max() < 1.0
     assert set(ValveModel.load(out).leaflets) == {"anterior", "posterior"}
 
 
