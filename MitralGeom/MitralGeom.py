@@ -265,8 +265,8 @@ class MitralGeomParameterNode:
     leafletsApart: bool = False  # closed valve: an anterior and a posterior leaflet segment
     leafletSegments: str = LEAFLETS
     poseMode: Annotated[str, Choice(POSE_MODES)] = "free"
-    K: Annotated[int, WithinRange(1, 64)] = 16
-    L: Annotated[int, WithinRange(1, 128)] = 32
+    K: Annotated[int, WithinRange(0, 64)] = 0  # 0: what the samples support
+    L: Annotated[int, WithinRange(0, 128)] = 0
     lam: Annotated[float, WithinRange(0.0, 1.0)] = 1e-4
     resultName: str = "Mitral valve"
     level: Annotated[float, WithinRange(0.5, 1.0)] = 1.0
@@ -736,7 +736,7 @@ class MitralGeomLogic(ScriptedLoadableModuleLogic):
         return segment.GetName()
 
     def analyze(self, inputNode, segmentNames=None, resultName: str = "Mitral valve", poseMode: str = "free",
-                K: int = 16, L: int = 32, lam: float = 1e-4, progress=None):
+                K: int = 0, L: int = 0, lam: float = 1e-4, progress=None):
         """Analyse segments (each a leaflet, one shared superquadric) or a model; results in a folder.
 
         A labelmap segment is analysed by the surface of its voxels, made as the library makes
@@ -761,7 +761,9 @@ class MitralGeomLogic(ScriptedLoadableModuleLogic):
         else:
             meshes = {"valve": mrml.mesh_from_model_node(inputNode)}
         meshes = {n: mg.clean_mesh(m) for n, m in meshes.items()}
-        settings = mg.Settings(pose_mode=poseMode, K=int(K), L=int(L), lam=float(lam))
+        # 0 leaves the orders to the library (16 / 32 over the superquadric, what the
+        # samples support over a leaflet's chart)
+        settings = mg.Settings(pose_mode=poseMode, K=int(K) or None, L=int(L) or None, lam=float(lam))
         model = mg.analyze(meshes, settings, progress=progress)
         mrml.model_to_scene(slicer.mrmlScene, model, resultName)
         mrml.store_model(slicer.mrmlScene, model, resultName)

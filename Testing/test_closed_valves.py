@@ -111,8 +111,9 @@ def test_closed_valve_model_round_trip_and_measures(tmp_path):
         # anatomical length at the middle of the leaflet, along its mid-sheet
         s = np.linspace(0, 1, 200)
         truth_len = np.linalg.norm(np.diff(tr.mid_sheet(s, np.full_like(s, 0.5)), axis=0), axis=1).sum()
-        # the model's sheet stops a rim band (about a thickness) short of each rim
-        assert truth_len - 3.0 < meas[f"{name} Leaflet length (middle)"] <= truth_len + 0.2
+        # ours runs from rim tip to rim tip: half a thickness beyond each end of the mid-sheet
+        tips = truth_len + 0.5 * (tr.thickness(np.array([0.0]), [0.5]) + tr.thickness(np.array([1.0]), [0.5]))[0]
+        assert abs(meas[f"{name} Leaflet length (middle)"] - tips) < 0.03 * tips, (meas[f"{name} Leaflet length (middle)"], tips)
     model.save(tmp_path / "closed")
     again = mg.ValveModel.load(tmp_path / "closed")
     assert again.warnings == model.warnings and again.quality == model.quality
@@ -195,3 +196,37 @@ def test_chart_route_is_deterministic():
     b = mg.analyze(ph.leaflets, CHART).surfaces()["medial"]
     assert np.array_equal(a.points, b.points)
     assert np.array_equal(join_meshes([a]).faces, b.faces)
+
+
+def test_shipped_3d_tee_sample_over_charts():
+    """The shipped closed valve (manual 3-D TEE label map, 0.5 mm voxels): the self-check
+    passes, and the thickness agrees with a direct measure on the label map (twice the
+    distance transform on the leaflets' ridge voxels) within a voxel."""
+    import SimpleITK as sitk
+    from scipy import ndimage
+
+    image = imaging.read_image(mg.sample_data_path("mvtool_3dtee/008_00_gt.nii.gz"))
+    names = {"anterior": 2, "posterior": 3}
+    model = mg.analyze(imaging.label_surfaces(image, names))
+    print("\n3-D TEE sample, self-check:", {n: {k: round(v, 3) for k, v in q.items()} for n, q in model.quality.items()})
+    assert model.warnings == []
+    labels = sitk.GetArrayFromImage(image)
+    spacing = np.array(image.GetSpacing())[::-1]
+    for name, value in names.items():
+        mask = labels == value
+        edt = ndimage.distance_transform_edt(mask, sampling=spacing)
+        ridge = mask & (edt == ndimage.maximum_filter(edt, size=3)) & (edt > 0)
+        ridge_pts = np.array([image.TransformIndexToPhysicalPoint([int(i) for i in p[::-1]])
+                              for p in np.argwhere(ridge)])
+        s, t = np.meshgrid(np.linspace(0.05, 0.95, 30), np.linspace(0.05, 0.95, 60), indexing="ij")
+        m, _, thick = model.leaflets[name].mid_sheet(s.ravel(), t.ravel())
+        d, j = cKDTree(ridge_pts).query(m)
+        near = d < 1.0
+        diff = thick[near] - 2.0 * edt[ridge][j[near]]
+        print(f"{name}: model - direct thickness median {np.median(diff):+.3f} mm, "
+              f"median |diff| {np.median(np.abs(diff)):.3f} mm over {near.sum()} points")
+        assert near.mean() > 0.8
+        assert abs(np.median(diff)) < 0.5 and np.median(np.abs(diff)) < 0.5  # a voxel
+        assert model.quality[name]["negative_thickness_fraction"] < 0.01
+    meas = model.measurements()
+    assert 140 < meas["Annulus circumference (3D)"] < 175  # the annulus label's inner edge: 161 mm

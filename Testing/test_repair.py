@@ -123,6 +123,25 @@ def test_defect_is_repaired_to_the_clean_answer_or_refused(clean, corpus, name):
     assert max(err.values()) < TOLERANCE, (name, describe_repairs(report), err)
 
 
+@pytest.mark.parametrize("name", ["flipped", "mirrored", "2 missing", "20 missing", "unwelded", "metres",
+                                  "metres, units='m'", "8 mm hole"])
+def test_library_analyze_repairs_or_refuses_by_itself(clean, corpus, name):
+    """`mg.analyze` on the defective mesh as it comes (no explicit repair call): the clean
+    answer within 1% with the repair counted in its stage report, or the refusal."""
+    _, _, ref = clean
+    mesh, kwargs, expected = corpus[name]
+    settings = mg.Settings(**SETTINGS, **kwargs)
+    if isinstance(expected, tuple):
+        with pytest.raises(mg.MeshError, match=expected[1]):
+            mg.analyze(mesh, settings)
+        return
+    model = mg.analyze(mesh, settings)
+    report = model.stage_reports["repair"]["valve"]
+    assert report["changed"] and (expected == "scale" or report[expected] > 0), report
+    err = _errors(model.measurements(), ref)
+    assert max(err.values()) < TOLERANCE, (name, err)
+
+
 def test_exact_repairs_give_back_the_clean_mesh(clean, corpus):
     ph = clean[0]
     for name in ("flipped", "duplicated", "dangling fragment", "non-manifold fin"):

@@ -450,8 +450,14 @@ def flow_mvtool():
     click(ui.analyzeButton)
     ours = measurements(folder_nodes(slicer, "mvtool")["measurements"])
     lm = imaging.read_image(path)
-    theirs = mg.analyze(imaging.label_surfaces(lm, {"anterior": 2, "posterior": 3})).measurements()
+    model = mg.analyze(imaging.label_surfaces(lm, {"anterior": 2, "posterior": 3}))
+    theirs = model.measurements()
+    # the self-check rides along in the table, one row per leaflet and check
+    checks = {k: v for k, v in ours.items() if k.startswith("Self-check ")}
+    ours = {k: v for k, v in ours.items() if k not in checks}
     assert set(ours) == set(theirs), sorted(set(ours) ^ set(theirs))
+    assert checks and set(checks) == {f"Self-check {n}: {k}" for n, q in model.quality.items() for k in q}
+    assert model.warnings == [] and widget.logic.lastWarnings == []
     for key in ("Mean thickness", "Annulus circumference (3D)", "A-P distance", "AL-PM distance",
                 "Leaflet area (atrial) - anterior (3D)", "Leaflet area (atrial) - posterior (3D)"):
         assert abs(ours[key] - theirs[key]) <= 0.01 * abs(theirs[key]), (key, ours[key], theirs[key])
