@@ -526,18 +526,20 @@ def commissural_corners(free: np.ndarray, window_mm: float = 1.5, min_turn_deg: 
 
 
 def _without_pinches(side: Mesh) -> Mesh:
-    """The side less the triangles at vertices where its boundary touches itself, so its
-    outer boundary is one simple loop (largest piece kept)."""
+    """The largest piece of the side less the triangles at vertices where its boundary
+    touches itself, so its outer boundary is one simple loop."""
+    def largest(mesh):
+        comp = mesh.face_components()
+        return mesh.submesh(comp == np.argmax(np.bincount(comp, weights=mesh.face_areas())))[0]
+
+    side = largest(side)
     for _ in range(10):
         he = side.half_edges()
         b = he.directed[he.use_count() == 1]
         pinch = np.flatnonzero(np.bincount(b[:, 0], minlength=side.n_points) > 1)
         if len(pinch) == 0:
             break
-        keep = ~np.isin(side.faces, pinch).any(axis=1)
-        side, _ = side.submesh(keep)
-        comp = side.face_components()
-        side, _ = side.submesh(comp == np.argmax(np.bincount(comp, weights=side.face_areas())))
+        side = largest(side.submesh(~np.isin(side.faces, pinch).any(axis=1))[0])
     return side
 
 
@@ -625,10 +627,6 @@ def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings, sta
         raise MeshError(f"leaflet {name!r} has almost nothing more than {band:.2f} mm from its rim; "
                         "give a finer mesh.")
     atrial, _ = atrial_full.submesh(inner)
-    comp = atrial.face_components()
-    atrial, _ = atrial.submesh(comp == np.argmax(np.bincount(comp, weights=atrial.face_areas())))
-    f = atrial.faces
-    edge = float(np.linalg.norm(atrial.points[f[:, 1]] - atrial.points[f[:, 0]], axis=1).mean())
     corners = commissural_corners(free, window_mm=max(1.5, 2.0 * band))
     uv, atrial = _chart_of_side(atrial, annulus, free, corners)
     areas = atrial.face_areas()

@@ -184,6 +184,25 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
+def rigid_motion(transform, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(rotation (3, 3), translation (3,) mm) from None (none), "random" (drawn from ``rng``:
+    a uniform rotation, a shift of up to 40 mm) or a (rotation, translation) pair."""
+    if transform is None:
+        return np.eye(3), np.zeros(3)
+    if isinstance(transform, str):
+        if transform != "random":
+            raise InputError(f"transform must be None, 'random' or (rotation, translation); got {transform!r}.")
+        return random_rotation(rng), rng.uniform(-40, 40, size=3)
+    try:
+        rotation, translation = (np.asarray(x, float) for x in transform)
+    except (TypeError, ValueError):
+        raise InputError("transform must be None, 'random' or a pair (rotation (3,3), translation (3,)).") from None
+    if rotation.shape != (3, 3) or translation.shape != (3,) \
+            or not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-9) or np.linalg.det(rotation) < 0:
+        raise InputError("transform must be (a proper 3x3 rotation matrix, a translation of 3 numbers).")
+    return rotation, translation
+
+
 LEAFLET_OMEGA = {"anterior": (0.12, np.pi - 0.12), "posterior": (-np.pi + 0.12, -0.12)}
 
 
@@ -256,16 +275,7 @@ def make_phantom(n_omega: int = 240, n_s: int = 40, n_cap: int = 8, *,
         mesh.points = mesh.points + rng.normal(scale=noise_mm, size=mesh.points.shape)
 
     if transform is not None:
-        if isinstance(transform, str):
-            if transform != "random":
-                raise InputError(f"transform must be None, 'random' or (rotation, translation); got {transform!r}.")
-            rotation = random_rotation(rng)
-            translation = rng.uniform(-40, 40, size=3)
-        else:
-            rotation, translation = (np.asarray(t, float) for t in transform)
-            if rotation.shape != (3, 3) or not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-9) \
-                    or np.linalg.det(rotation) < 0:
-                raise InputError("transform rotation must be a proper 3x3 rotation matrix.")
+        rotation, translation = rigid_motion(transform, rng)
         mesh = mesh.transformed(rotation, translation)
         posed = Superquadric(sq.a1, sq.a2, sq.a3, sq.e1, sq.e2, 0.0,
                              rotation @ sq.center + translation, rotation @ sq.tilt)

@@ -45,7 +45,7 @@ import numpy as np
 
 from .errors import InputError
 from .mesh import Mesh
-from .phantom import random_rotation, voxelize
+from .phantom import rigid_motion, voxelize
 from .superquadric import grid_faces
 
 ATRIAL, VENTRICULAR, CAP = 0, 1, 2
@@ -687,21 +687,7 @@ def make_closed_phantom(shape: ClosedValveShape | None = None, *, n_s: int = 24,
     if noise_mm < 0:
         raise InputError(f"noise_mm must be >= 0, got {noise_mm}.")
     rng = np.random.default_rng(seed)
-    rotation, translation = np.eye(3), np.zeros(3)
-    if transform is not None:
-        if isinstance(transform, str):
-            if transform != "random":
-                raise InputError(f"transform must be None, 'random' or (rotation, translation); got {transform!r}.")
-            rotation = random_rotation(rng)
-            translation = rng.uniform(-40, 40, size=3)
-        else:
-            try:
-                rotation, translation = (np.asarray(x, float) for x in transform)
-            except (TypeError, ValueError):
-                raise InputError("transform must be None, 'random' or a pair (rotation (3,3), translation (3,)).")
-            if rotation.shape != (3, 3) or translation.shape != (3,) \
-                    or not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-9) or np.linalg.det(rotation) < 0:
-                raise InputError("transform must be (a proper 3x3 rotation matrix, a translation of 3 numbers).")
+    rotation, translation = rigid_motion(transform, rng)
 
     names = shape.leaflet_names()
     curves = _contact_curves(shape)

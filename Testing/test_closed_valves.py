@@ -161,33 +161,32 @@ def test_fused_closed_valve_is_refused_with_the_reason():
     assert len(str(info.value)) > 40
 
 
+def _flagged_or_refused(leaflets: dict, what: str):
+    """A wrongly assembled valve: refused with a reason, or analysed with warnings."""
+    try:
+        model = mg.analyze(leaflets, CHART)
+    except mg.MitralGeomError as exc:
+        print(f"\n{what}: refused:", exc)
+        assert str(exc)
+        return
+    print(f"\n{what}: warnings", model.warnings)
+    assert model.warnings
+
+
 def test_mirrored_leaflet_trips_the_fidelity_check():
-    """A valve assembled wrongly (the posterior leaflet mirrored across the coaptation) is
-    refused or flagged."""
+    """The posterior leaflet mirrored upside down across the valve's plane."""
     ph = make_closed_phantom()
     wrong = ph.leaflets["posterior"].copy()
     wrong.points = wrong.points * np.array([1.0, 1.0, -1.0])
     wrong.faces = wrong.faces[:, ::-1].copy()
-    try:
-        model = mg.analyze({"anterior": ph.leaflets["anterior"], "posterior": wrong}, CHART)
-    except mg.MitralGeomError as exc:
-        print("\nmirrored: refused:", exc)
-        return
-    print("\nmirrored: warnings", model.warnings)
-    assert model.warnings
+    _flagged_or_refused({"anterior": ph.leaflets["anterior"], "posterior": wrong}, "mirrored")
 
 
 def test_joined_leaflets_of_two_valves_are_flagged():
-    """Leaflets from two different valves (a small and a large one): flagged or refused."""
-    small = make_closed_phantom(FAMILY["small"])
-    large = make_closed_phantom(FAMILY["large"])
-    try:
-        model = mg.analyze({"anterior": small.leaflets["anterior"], "posterior": large.leaflets["posterior"]}, CHART)
-    except mg.MitralGeomError as exc:
-        print("\ntwo valves: refused:", exc)
-        return
-    print("\ntwo valves: warnings", model.warnings)
-    assert model.warnings
+    """Leaflets from two different valves (a small and a large one)."""
+    small, large = make_closed_phantom(FAMILY["small"]), make_closed_phantom(FAMILY["large"])
+    _flagged_or_refused({"anterior": small.leaflets["anterior"], "posterior": large.leaflets["posterior"]},
+                        "two valves")
 
 
 def test_chart_route_is_deterministic():

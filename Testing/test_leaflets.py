@@ -9,7 +9,7 @@ import MitralGeomLib as mg
 from MitralGeomLib.chart import ChartField, fit_chart_field, folded_fraction, harmonic_chart
 from MitralGeomLib.closest import SurfaceLocator, closest_on_triangles
 from MitralGeomLib.leaflets import QUALITY_BOUNDS, quality_warnings, smooth_arc
-from MitralGeomLib.partition import ATRIAL, UNASSIGNED
+from MitralGeomLib.partition import UNASSIGNED
 from MitralGeomLib.sheet import leaflet_sides
 from MitralGeomLib.superquadric import grid_faces
 
