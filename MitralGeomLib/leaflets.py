@@ -446,9 +446,6 @@ def analyze_leaflets(meshes: dict, settings, report=None, stage_reports: dict | 
     report(0.15, "rims")
     curves = {name: _rim_curve(s) for name, s in sides.items()}
     axis = _valve_axis(sides, np.vstack(list(curves.values())))
-    if settings.atrial_direction is not None:
-        given = np.asarray(settings.atrial_direction, float)
-        axis = axis if axis @ given >= 0 else -axis
     thickness = float(np.median([s.thickness_mm for s in sides.values()]))
     size = float(np.linalg.norm(np.ptp(np.vstack([m.points for m in meshes.values()]), axis=0)))
     tolerance = max(thickness, 0.01 * size)
@@ -465,9 +462,10 @@ def analyze_leaflets(meshes: dict, settings, report=None, stage_reports: dict | 
     for name, s in sides.items():
         if s.vector_area(ATRIAL) @ axis < 0:
             s.flip()
-    # valve frame: z atrial, y towards the anterior leaflet, x = y cross z
+    # valve frame: z atrial, y towards the anterior leaflet (or Settings.anterior_point), x = y cross z
     anterior = "anterior" if "anterior" in meshes else max(sides, key=lambda n: sides[n].side(ATRIAL)[0].area())
-    ant_centre = arcs[anterior][0].mean(axis=0) - centre
+    ant_centre = (np.asarray(settings.anterior_point, float) if settings.anterior_point is not None
+                  else arcs[anterior][0].mean(axis=0)) - centre
     y = ant_centre - (ant_centre @ axis) * axis
     y /= np.linalg.norm(y)
     axes = ValveAxes(centre, np.stack([np.cross(y, axis), y, axis], 1))

@@ -745,11 +745,108 @@ def repair_mesh(mesh: Mesh, units: str = "mm", *, check_size: bool = True, weld_
         report["holes_filled"], report["hole_triangles"], loops = _fill_holes(s)
     report["flipped_triangles"] += _orient_outward(s)
     work, _ = _drop_unused(s.mesh)  # vertices of dropped triangles
+    regions = crossing_regions(work, self_intersections(work))
+    report["self_intersection_regions"] = len(regions)
+    if regions:
+        # no well-kept library here untangles a surface through itself safely: refuse it
+        where = "; ".join("(" + ", ".join(f"{v:.1f}" for v in g.mean(axis=0)) + ")" for g in regions[:5])
+        raise MeshError(f"the surface passes through itself in {len(regions)} place(s), about {where} mm (found "
+                        "in a sample of its triangles): a fold, or a sheet pushed through another. Fix it where "
+                        "it crosses (re-segment there, or smooth and remesh the surface) and try again.")
     if loops is None:
         loops = _boundary_cycles(_Surface(work))
     report.update({"units": units, "scale": scale, "size_mm": round(size, 3), "boundary_loops": len(loops),
                    "triangles": int(work.n_faces), "changed": work is not mesh})
     return work, report
+
+
+def _segments_cross_triangles(p0, p1, a, b, c, eps: float = 1e-9) -> np.ndarray:
+    """Whether each segment p0-p1 passes through the interior of triangle (a, b, c)
+    (Moller-Trumbore on the segment's parameter range), all (N, 3)."""
+    d = p1 - p0
+    e1, e2 = b - a, c - a
+    h = np.cross(d, e2)
+    det = np.einsum("ij,ij->i", e1, h)
+    ok = np.abs(det) > eps * np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1) * np.linalg.norm(d, axis=1)
+    inv = np.divide(1.0, det, out=np.zeros_like(det), where=ok)
+    sv = p0 - a
+    u = np.einsum("ij,ij->i", sv, h) * inv
+    q = np.cross(sv, e1)
+    v = np.einsum("ij,ij->i", d, q) * inv
+    t = np.einsum("ij,ij->i", e2, q) * inv
+    inside = 1e-6
+    return ok & (u > inside) & (v > inside) & (u + v < 1 - inside) & (t > inside) & (t < 1 - inside)
+
+
+def self_intersections(mesh: Mesh, sample: int = 50000, k: int = 12, seed: int = 0) -> np.ndarray:
+    """Points (mm) where the surface passes through itself, from a sample of its triangles.
+
+    Each sampled triangle is tested against its ``k`` nearest triangles (by centroid) that
+    share no vertex with it: an edge of one through the other is a crossing. A fold or a
+    sheet pushed through another spans many triangles, so a sample finds it; a crossing
+    of a few triangles may be missed.
+    """
+    from scipy.spatial import cKDTree
+
+    f, p = mesh.faces, mesh.points
+    n = len(f)
+    if n < 4:
+        return np.zeros((0, 3))
+    rng = np.random.default_rng(seed)
+    pick = np.arange(n) if n <= sample else np.sort(rng.choice(n, sample, replace=False))
+    centroids = p[f].mean(axis=1)
+    _, nb = cKDTree(centroids).query(centroids[pick], k=min(k + 1, n))
+    a_idx = np.repeat(pick, nb.shape[1])
+    b_idx = nb.ravel()
+    shared = (f[a_idx][:, :, None] == f[b_idx][:, None, :]).any(axis=(1, 2))
+    a_idx, b_idx = a_idx[~shared], b_idx[~shared]
+    crossed = np.zeros(len(a_idx), bool)
+    where = np.zeros((len(a_idx), 3))
+    for one, other in ((a_idx, b_idx), (b_idx, a_idx)):
+        ta, tb = p[f[one]], p[f[other]]
+        for i, j in ((0, 1), (1, 2), (2, 0)):
+            cross = _segments_cross_triangles(ta[:, i], ta[:, j], tb[:, 0], tb[:, 1], tb[:, 2]) & ~crossed
+            where[cross] = 0.5 * (ta[cross, i] + ta[cross, j])
+            crossed |= cross
+    a_idx, b_idx, where = a_idx[crossed], b_idx[crossed], where[crossed]
+    if len(a_idx):
+        # Noise wrinkles a tightly curved surface (a rounded rim) into crossings of
+        # triangles a ring or two apart; a fold or a sheet through another crosses
+        # triangles far apart on the surface. Keep those: no vertex within two edges.
+        from scipy import sparse
+
+        he = mesh.half_edges()
+        e = he.directed
+        adj = sparse.csr_matrix((np.ones(len(e), bool), (e[:, 0], e[:, 1])), shape=(len(p), len(p)))
+        adj = adj + adj.T + sparse.identity(len(p), dtype=bool, format="csr")
+        ring2 = (adj @ adj).tocsr()
+        near = np.zeros(len(a_idx), bool)
+        for i in range(3):
+            for j in range(3):
+                near |= np.asarray(ring2[f[a_idx, i], f[b_idx, j]]).ravel() > 0
+        where = where[~near]
+    return where
+
+
+def crossing_regions(mesh: Mesh, crossings: np.ndarray) -> list[np.ndarray]:
+    """The crossings that form a region larger than noise makes: linked within two mean
+    edge lengths, a group extending over more than max(2 mm, 4 edge lengths). Noise
+    wrinkles a tightly curved surface (a rounded rim) into scattered specks of crossings;
+    a fold or a sheet pushed through another crosses along a line."""
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    if len(crossings) == 0:
+        return []
+    f = mesh.faces
+    edge = float(np.linalg.norm(mesh.points[f[:, 1]] - mesh.points[f[:, 0]], axis=1).mean())
+    pairs = cKDTree(crossings).query_pairs(2.0 * edge, output_type="ndarray")
+    from scipy import sparse
+
+    graph = sparse.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(crossings),) * 2)
+    _, label = connected_components(graph, directed=False)
+    groups = [crossings[label == k] for k in np.unique(label)]
+    return [g for g in groups if np.linalg.norm(np.ptp(g, axis=0)) > max(2.0, 4.0 * edge)]
 
 
 def describe_repairs(report: dict) -> str:
