@@ -22,8 +22,8 @@ For each leaflet (a closed thin solid):
 5. the mid-sheet sampled side to side (each atrial vertex and its closest point on the
    ventricular side: their midpoint) and fitted over the chart as `chart.ChartField`s of
    its coordinates in the valve frame; the thickness from each side's offset from that
-   smooth mid-sheet along its normal, fitted side by side (a closest-point distance
-   between two rough sides runs thin);
+   smooth mid-sheet along its normal (a closest-point distance between two rough sides
+   runs thin), modelled as its logarithm so that it stays positive;
 6. a self-check (`quality`): reconstructed sides against the input, folded chart
    triangles, thickness against rays cast through the input along the medial normal,
    negative thickness, free edges above the annulus, commissures that do not meet.
@@ -76,14 +76,15 @@ class ChartLeaflet:
     """One leaflet modelled over its own chart (see the module docstring).
 
     medial : {"x", "y", "z"} ChartFields of the mid-sheet in valve-frame coordinates (mm)
-    thickness : ChartField (mm)
+    log_thickness : ChartField of the natural log of the thickness (log mm): positive by
+        construction wherever the chart is evaluated, also where it extrapolates
     axes : ValveAxes of the valve
     normal_sign : +1 / -1, makes d(medial)/ds x d(medial)/dt point to the atrium
     """
 
     name: str
     medial: dict
-    thickness: ChartField
+    log_thickness: ChartField
     axes: ValveAxes
     normal_sign: float
     annulus_curve: np.ndarray
@@ -102,9 +103,9 @@ class ChartLeaflet:
         from .model import _level  # one level-of-detail rule for both routes
 
         medial = {k: f.with_cosine(_level(f.cosine, level)) for k, f in self.medial.items()}
-        if self.thickness is None:  # while the model is being fitted
+        if self.log_thickness is None:  # while the model is being fitted
             return medial, None
-        return medial, self.thickness.with_cosine(_level(self.thickness.cosine, level))
+        return medial, self.log_thickness.with_cosine(_level(self.log_thickness.cosine, level))
 
     def mid_sheet(self, s, t, level=None, h: float = 1e-4):
         """Medial points (input coordinates), unit normals towards the atrium, thickness."""
@@ -121,7 +122,7 @@ class ChartLeaflet:
         n = np.cross(ds, dt) * self.normal_sign
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
         R = self.axes.rotation
-        return self.axes.to_input(local), n @ R.T, None if thick is None else thick.evaluate(s, t)
+        return self.axes.to_input(local), n @ R.T, None if thick is None else np.exp(thick.evaluate(s, t))
 
     def medial_grid(self, level=None, n_s: int = 40, n_t: int = 120):
         """The mid-sheet on an n_s x n_t chart grid with the rims as an extra first and last
@@ -198,7 +199,7 @@ class ChartLeaflet:
                 "landmarks": {}}
 
     def fields(self) -> dict:
-        return {**{f"medial_{k}": f for k, f in self.medial.items()}, "thickness": self.thickness}
+        return {**{f"medial_{k}": f for k, f in self.medial.items()}, "log_thickness": self.log_thickness}
 
     def arrays(self, prefix: str) -> dict:
         out = {f"{prefix}/{k}": f.coefficient_array() for k, f in self.fields().items()}
@@ -211,7 +212,7 @@ class ChartLeaflet:
     def from_saved(cls, name: str, doc: dict, arrays, prefix: str) -> "ChartLeaflet":
         fields_ = {k: ChartField.from_array(arrays[f"{prefix}/{k}"], *doc["orders"][k]) for k in doc["orders"]}
         axes = ValveAxes(np.array(doc["axes"]["origin"]), np.array(doc["axes"]["rotation"]))
-        return cls(name, {k: fields_[f"medial_{k}"] for k in MEDIAL}, fields_["thickness"], axes,
+        return cls(name, {k: fields_[f"medial_{k}"] for k in MEDIAL}, fields_["log_thickness"], axes,
                    doc["normal_sign"], arrays[f"{prefix}/annulus_curve"], arrays[f"{prefix}/free_edge_curve"],
                    arrays[f"{prefix}/commissures"], measurements=doc.get("measurements", {}),
                    quality=doc.get("quality", {}))
@@ -671,9 +672,10 @@ def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings, sta
         leaf.normal_sign = -1.0
         n = -n
     # Thickness, second pass: each side's offset from the smooth mid-sheet along its
-    # normal, fitted on its own. A closest-point distance between two rough (noisy,
-    # voxel-stepped) sides picks the nearest bump and so runs thin; offsets along a
-    # smooth normal average the roughness out.
+    # normal. A closest-point distance between two rough (noisy, voxel-stepped) sides
+    # picks the nearest bump and so runs thin; offsets along a smooth normal average the
+    # roughness out. The ventricular offsets are fitted as a field, the thickness at each
+    # atrial sample is its offset less that field, and its logarithm is modelled.
     offset_a = np.einsum("ij,ij->i", p - m, n)
     v_idx = np.arange(ventricular.n_points)
     if len(v_idx) > max_samples:
@@ -688,9 +690,14 @@ def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings, sta
     mv, nv, _ = leaf.mid_sheet(v_uv[inside, 0], v_uv[inside, 1])
     offset_v = np.einsum("ij,ij->i", vp[inside] - mv, nv)
     v_weights = ventricular.vertex_areas()[v_idx][inside]
-    atrial_offset = atrial_fitter.fit(offset_a)
     ventricular_offset = ChartFitter(v_uv[inside, 0], v_uv[inside, 1], v_weights, K, L, spec, _gaps).fit(offset_v)
-    leaf.thickness = atrial_offset - ventricular_offset
+    across = offset_a - ventricular_offset.evaluate(s_, t_)
+    # a side pair closer than a tenth of the leaflet's thickness is a defect of the input
+    floor = 0.1 * float(np.median(across))
+    if floor <= 0:
+        raise MeshError(f"leaflet {name!r}: its sides do not lie either side of its mid-sheet; is it a thin "
+                        "leaflet with two sides?")
+    leaf.log_thickness = atrial_fitter.fit(np.log(np.maximum(across, floor)))
     leaf.partition = sides
     leaf.report = {"orders": [int(K), int(L)], "samples": int(len(idx)), "chart_folded_fraction": folded,
                    "rim_band_mm": band, "commissural_edges_mm": [float(_arclength(free[:corners[0] + 1])[-1]),

@@ -336,8 +336,8 @@ def model_to_scene(scene, model, folder_name: str = "Mitral valve", level=None) 
         {"Parameter": keys, "Value": [params[k] for k in keys],
          "Unit": ["mm", "mm", "mm", "", "", "rad", "mm", "mm", "mm"]})
     # power spectrum of the atrial field, by omega order (summed over the eta order); of the
-    # thickness field's cosines, by order across, for a leaflet over its chart
-    spectral = leaf.atrial if hasattr(leaf, "atrial") else leaf.thickness.cosine
+    # log-thickness field's cosines, by order across, for a leaflet over its chart
+    spectral = leaf.atrial if hasattr(leaf, "atrial") else leaf.log_thickness.cosine
     p = np.abs(spectral.coefficients) ** 2
     _, l = spectral.mode_numbers()
     per_l = p.sum(axis=0)

@@ -746,6 +746,11 @@ def repair_mesh(mesh: Mesh, units: str = "mm", *, check_size: bool = True, weld_
     report["flipped_triangles"] += _orient_outward(s)
     work, _ = _drop_unused(s.mesh)  # vertices of dropped triangles
     regions = crossing_regions(work, self_intersections(work))
+    if regions:
+        # noise crinkles tightly curved places (rounded rims) into crossings that a light
+        # smoothing takes away; a fold or a sheet through another stays
+        smooth = _taubin(work)
+        regions = crossing_regions(smooth, self_intersections(smooth))
     report["self_intersection_regions"] = len(regions)
     if regions:
         # no well-kept library here untangles a surface through itself safely: refuse it
@@ -826,6 +831,24 @@ def self_intersections(mesh: Mesh, sample: int = 50000, k: int = 12, seed: int =
                 near |= np.asarray(ring2[f[a_idx, i], f[b_idx, j]]).ravel() > 0
         where = where[~near]
     return where
+
+
+def _taubin(mesh: Mesh, iterations: int = 10, lam: float = 0.5, mu: float = -0.53) -> Mesh:
+    """A copy of the mesh smoothed by Taubin's lambda|mu steps (umbrella operator): noise
+    removed, shape and size kept."""
+    from scipy import sparse
+
+    e = mesh.half_edges().directed
+    n = mesh.n_points
+    adj = sparse.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    adj = ((adj + adj.T) > 0).astype(float)
+    degree = np.asarray(adj.sum(axis=1)).ravel()
+    average = sparse.diags(1.0 / np.maximum(degree, 1)) @ adj
+    p = mesh.points.copy()
+    for _ in range(iterations):
+        for factor in (lam, mu):
+            p = p + factor * (average @ p - p)
+    return Mesh(p, mesh.faces)
 
 
 def crossing_regions(mesh: Mesh, crossings: np.ndarray) -> list[np.ndarray]:

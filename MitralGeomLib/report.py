@@ -55,13 +55,13 @@ def _chart_figures(plt, leaf, directory: Path, tag: str) -> list[Path]:
     axes[0].set_ylabel("s (annulus 0 to free edge 1)")
     axes[0].set_title(f"{leaf.name}: thickness over its chart (mm)")
     fig.colorbar(im, ax=axes[0], label="mm")
-    f = leaf.thickness.cosine
+    f = leaf.log_thickness.cosine
     k, l = f.mode_numbers()
     im = axes[1].imshow(f.power_spectrum(-100), origin="lower", aspect="auto", cmap="magma",
                         extent=[l[0] - 0.5, l[-1] + 0.5, k[0] - 0.5, k[-1] + 0.5], vmin=-100, vmax=0)
     axes[1].set_xlabel("l (order across, t)")
     axes[1].set_ylabel("k (order along, s)")
-    axes[1].set_title(f"{leaf.name}: thickness cosine spectrum (dB), {f.nonzeros()} of {f.coefficients.size} nonzero")
+    axes[1].set_title(f"{leaf.name}: log-thickness cosine spectrum (dB), {f.nonzeros()} of {f.coefficients.size} nonzero")
     fig.colorbar(im, ax=axes[1], label="dB")
     p = directory / f"{tag}thickness_map.png"
     fig.savefig(p, dpi=110)

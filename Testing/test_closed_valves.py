@@ -228,4 +228,5 @@ def test_shipped_3d_tee_sample_over_charts():
         assert abs(np.median(diff)) < 0.5 and np.median(np.abs(diff)) < 0.5  # a voxel
         assert model.quality[name]["negative_thickness_fraction"] < 0.01
     meas = model.measurements()
+    assert meas["Min thickness"] > 0  # the thickness is modelled as its logarithm
     assert 140 < meas["Annulus circumference (3D)"] < 175  # the annulus label's inner edge: 161 mm
