@@ -54,7 +54,7 @@ MEDIAL = ("x", "y", "z")
 #: Self-check bounds: above them `ValveModel.warnings` says so and the CLI exits 3.
 QUALITY_BOUNDS = {"reconstruction_mean_mm": 0.5, "reconstruction_p95_mm": 1.5, "folded_fraction": 0.01,
                   "thickness_check_relative": 0.15, "negative_thickness_fraction": 0.01,
-                  "free_edge_height_mm": 2.0}
+                  "free_edge_height_mm": 2.0, "overlap_fraction": 0.01}
 
 
 @dataclass
@@ -368,6 +368,27 @@ def split_rims(curves: dict, axis: np.ndarray, tolerance_mm: float, bins: int = 
     return arcs, centre, axis, ring
 
 
+def _overlaps(meshes: dict, thickness: dict, sample: int = 2000) -> dict:
+    """Per leaflet, the fraction of its surface lying inside another leaflet by more than a
+    quarter of that one's thickness: leaflets of one valve touch (the coaptation) but do
+    not pass through each other."""
+    rng = np.random.default_rng(0)
+    out = {}
+    locators = {n: SurfaceLocator(m) for n, m in meshes.items()}
+    normals = {n: m.face_normals() for n, m in meshes.items()}
+    for name, mesh in meshes.items():
+        pts = mesh.points[rng.choice(mesh.n_points, min(sample, mesh.n_points), replace=False)]
+        inside = np.zeros(len(pts), bool)
+        for other in meshes:
+            if other == name:
+                continue
+            q = locators[other].query(pts)
+            depth = -np.einsum("ij,ij->i", pts - q.points, normals[other][q.face])
+            inside |= depth > 0.25 * thickness[other]
+        out[name] = float(inside.mean())
+    return out
+
+
 def meet_at_commissures(leaflets: dict, reach_mm: float) -> None:
     """Cut neighbouring annulus arcs where they pass each other at a commissure.
 
@@ -481,6 +502,8 @@ def analyze_leaflets(meshes: dict, settings, report=None, stage_reports: dict | 
         # this valve.
         leaflets[name].quality["free_edge_height_mm"] = float(np.mean(axes.to_local(leaflets[name].free_edge_curve)[:, 2]))
     meet_at_commissures(leaflets, reach_mm=max(3.0, 3.0 * thickness))
+    for name, fraction in _overlaps(meshes, {n: s.thickness_mm for n, s in sides.items()}).items():
+        leaflets[name].quality["overlap_fraction"] = fraction
     # Neighbouring leaflets meet at the commissures: each end of an annulus arc lies by
     # the nearest end of another leaflet's arc.
     ends = {n: l.commissures for n, l in leaflets.items()}
@@ -803,6 +826,10 @@ def quality_warnings(name: str, q: dict) -> list[str]:
         out.append(f"{name}: one end of its annulus arc lies {q['commissure_gap_mm']:.1f} mm from every other "
                    f"leaflet's (bound {q['commissure_gap_bound_mm']:.1f} mm: 2 mm and three thicknesses): the "
                    "leaflets do not meet at a commissure. Are they of one valve, and all given?")
+    if q.get("overlap_fraction", 0) > b["overlap_fraction"]:
+        out.append(f"{name}: {q['overlap_fraction']:.1%} of it lies inside another leaflet (bound "
+                   f"{b['overlap_fraction']:.0%}): leaflets of one valve touch but do not pass through each other. "
+                   "Check the segments (one segmented into the other, or placed wrongly).")
     if q.get("thickness_check_rays", 1) == 0:
         out.append(f"{name}: no ray through the model's mid-sheet hit both sides of the input: thickness unchecked.")
     if q.get("negative_thickness_fraction", 0) > b["negative_thickness_fraction"]:

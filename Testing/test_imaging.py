@@ -178,11 +178,10 @@ def test_cli_segment_and_analyze_an_image(tmp_path, capsys):
     model = mg.ValveModel.load(res)
     assert set(model.leaflets) == {"anterior", "posterior"}
     assert 1.2 < model.measurements()["Mean thickness"] < 2.5  # voxel-thick echo leaflets
-    # FE shells of a closed valve's leaflets: the sides cross at the edges of the leaflets'
-    # domains, which the export refuses unless given a floor
-    assert main(["export", str(res), "--format", "abaqus", "--out", str(tmp_path / "fe")]) == 2
-    assert "thickness <= 0" in capsys.readouterr().err and not (tmp_path / "fe").exists()
-    assert main(["export", str(res), "--format", "abaqus", "--out", str(tmp_path / "fe"), "--min-thickness", "0.1"]) == 0
+    # FE shells of a closed valve's leaflets, each over its own chart: the thickness (its
+    # logarithm is modelled) is positive everywhere, so the export needs no floor
+    assert model.measurements()["Min thickness"] > 0
+    assert main(["export", str(res), "--format", "abaqus", "--out", str(tmp_path / "fe")]) == 0
     inp = (tmp_path / "fe" / "medial_shells.inp").read_text().splitlines()
     # the node sets: ANNULUS on the annulus label
     image = imaging.read_image(lm)
