@@ -152,7 +152,9 @@ def _level(field_: SpectralField, level) -> SpectralField:
 
 
 class ValveModel:
-    """Result of `analyze`; see DESIGN §4 for the attributes other code relies on."""
+    """Result of `analyze`: the superquadric, the leaflets (each a `LeafletModel` over the
+    superquadric's (eta, omega) domain or a `leaflets.ChartLeaflet` over its own chart), the
+    stage reports; surfaces, measurements, the self-check (`quality`, `warnings`), save/load."""
 
     def __init__(self, settings: Settings, superquadric: Superquadric, fit_report: FitReport,
                  leaflets: dict, stage_reports: dict | None = None):

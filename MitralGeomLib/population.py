@@ -1,7 +1,7 @@
 """Population analysis: valves in correspondence, the mean valve, modes of variation.
 
 Valves correspond through the superquadric's (eta, omega) domain once their frames agree
-(DESIGN §3.5): z the valve axis (atrium up), x along the commissures (a1 after
+(the valve frame): z the valve axis (atrium up), x along the commissures (a1 after
 canonicalisation), y towards the anterior leaflet. The canonical superquadric is defined up
 to a half turn about its axis (omega -> omega + pi); the valve frame's anterior direction
 fixes it, so each valve's fields and rims are turned into that common domain before they

@@ -1,8 +1,8 @@
 """Sparse spectral model of a deviation field over the superquadric's (eta, omega) domain.
 
 ``f(eta, omega) = sum_{|k|<=K, |l|<=L} c_kl exp(i (k u + l omega))`` with ``u = 2 eta``
-(DESIGN §3.3; the thesis' ``exp(-2 pi i (n eta + m omega))`` on a normalised period is the
-same basis), with Hermitian symmetry ``c_{-k,-l} = conj(c_kl)`` so that f is real.
+(the thesis' ``exp(-2 pi i (n eta + m omega))`` on a normalised period is the same
+basis), with Hermitian symmetry ``c_{-k,-l} = conj(c_kl)`` so that f is real.
 
 The coefficients solve the weighted LASSO
 

@@ -1,6 +1,7 @@
 """The superquadric that carries a valve's gross shape, and the (eta, omega) domain.
 
-Forms (DESIGN.md §3.1; the thesis' Eq. 1 and 6 are misprinted there):
+Forms (consistent with each other; the thesis' printed Eq. 1 swaps e1 and e2 inside the
+bracket and its Eq. 6 puts the power outside the arcsine, both misprints):
 
 * parametric ``p(eta, omega) = [a1 c(eta,e1) c(omega,e2), a2 c(eta,e1) s(omega,e2), a3 s(eta,e1)]``
   with signed powers ``c(t,e) = sgn(cos t)|cos t|^e`` and ``s(t,e) = sgn(sin t)|sin t|^e``;

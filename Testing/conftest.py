@@ -3,7 +3,6 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED_DATA = ROOT.parent / "shared" / "data"
 
 
 @pytest.fixture(scope="session")
@@ -21,12 +20,6 @@ def clean_model():
     ph = mg.make_phantom()
     return ph, mg.analyze(ph.mesh)
 
-
-@pytest.fixture(scope="session")
-def shared_data():
-    if not SHARED_DATA.is_dir():
-        pytest.skip(f"real valve data not found at {SHARED_DATA}")
-    return SHARED_DATA
 
 
 def sphere_mesh(radius: float, resolution: int):

@@ -1,4 +1,4 @@
-"""Batch of 16 phantom valves: 2 worker processes against 1 (issue target: >= 1.7x on 2 cores).
+"""Batch of 16 phantom valves: 2 worker processes against 1 (target: >= 1.7x on 2 cores).
 
     python Testing/Benchmarks/bench_batch.py [n_valves]      (default 16)
 """

@@ -1,4 +1,4 @@
-"""Image chain on an N^3 volume (issue target at N = 512: under 90 s on 2 cores, peak memory
+"""Image chain on an N^3 volume (target at N = 512: under 90 s on 2 cores, peak memory
 under 4x the float32 volume, within 1.3x of the same SimpleITK/VTK filters called directly).
 
     python Testing/Benchmarks/bench_imaging.py [N]      (default 512)

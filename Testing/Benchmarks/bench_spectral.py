@@ -1,4 +1,4 @@
-"""Spectral fit: Toeplitz FISTA vs FISTA with two NUFFTs per iteration (issue targets: >= 30x
+"""Spectral fit: Toeplitz FISTA vs FISTA with two NUFFTs per iteration (targets: >= 30x
 at 500k samples, K=32, L=64; whole fit of 1M samples < 2 s; a 1000 x 1000 evaluation < 0.5 s).
 
     python Testing/Benchmarks/bench_spectral.py

@@ -1,4 +1,4 @@
-"""Superquadric fit and projection at scale (issue targets: 1M-vertex fit < 3 s and >= 10x
+"""Superquadric fit and projection at scale (targets: 1M-vertex fit < 3 s and >= 10x
 faster than scipy's least_squares with a finite-difference Jacobian on all points, same
 optimum; projection of 1M points < 3 s).
 
