@@ -368,13 +368,12 @@ def split_rims(curves: dict, axis: np.ndarray, tolerance_mm: float, bins: int = 
     return arcs, centre, axis, ring
 
 
-def _overlaps(meshes: dict, thickness: dict, sample: int = 2000) -> dict:
+def _overlaps(meshes: dict, thickness: dict, locators: dict, sample: int = 2000) -> dict:
     """Per leaflet, the fraction of its surface lying inside another leaflet by more than a
     quarter of that one's thickness: leaflets of one valve touch (the coaptation) but do
     not pass through each other."""
     rng = np.random.default_rng(0)
     out = {}
-    locators = {n: SurfaceLocator(m) for n, m in meshes.items()}
     normals = {n: m.face_normals() for n, m in meshes.items()}
     for name, mesh in meshes.items():
         pts = mesh.points[rng.choice(mesh.n_points, min(sample, mesh.n_points), replace=False)]
@@ -493,16 +492,18 @@ def analyze_leaflets(meshes: dict, settings, report=None, stage_reports: dict | 
     axes = ValveAxes(centre, np.stack([np.cross(y, axis), y, axis], 1))
     valve = {"axes": axes, "ring": ring, "rim_tolerance_mm": tolerance, "anterior": anterior}
 
+    # one locator per input surface, for its self-check and the other leaflets' overlap check
+    locators = {n: SurfaceLocator(m) for n, m in meshes.items()}
     leaflets = {}
     for i, (name, s) in enumerate(sides.items()):
         report(0.2 + 0.6 * i / len(sides), f"chart and fields of {name}")
-        leaflets[name] = _fit_leaflet(name, s, arcs[name], axes, settings, stage_reports)
+        leaflets[name] = _fit_leaflet(name, s, arcs[name], axes, settings, stage_reports, locators[name])
         # A free edge hangs below the annulus (into the ventricle), or by a little above it
         # where a leaflet prolapses; far above it, the leaflet is upside down or not of
         # this valve.
         leaflets[name].quality["free_edge_height_mm"] = float(np.mean(axes.to_local(leaflets[name].free_edge_curve)[:, 2]))
     meet_at_commissures(leaflets, reach_mm=max(3.0, 3.0 * thickness))
-    for name, fraction in _overlaps(meshes, {n: s.thickness_mm for n, s in sides.items()}).items():
+    for name, fraction in _overlaps(meshes, {n: s.thickness_mm for n, s in sides.items()}, locators).items():
         leaflets[name].quality["overlap_fraction"] = fraction
     # Neighbouring leaflets meet at the commissures: each end of an annulus arc lies by
     # the nearest end of another leaflet's arc.
@@ -634,7 +635,8 @@ def _gaps(s, t, grid: int = 48):
     return cells[empty, 0], cells[empty, 1]
 
 
-def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings, stage_reports) -> ChartLeaflet:
+def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings, stage_reports,
+                 input_locator: SurfaceLocator) -> ChartLeaflet:
     annulus, free = arcs
     atrial_full, _ = sides.side(ATRIAL)
     ventricular, _ = sides.side(VENTRICULAR)
@@ -726,7 +728,7 @@ def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings, sta
                    "rim_band_mm": band, "commissural_edges_mm": [float(_arclength(free[:corners[0] + 1])[-1]),
                                                                  float(_arclength(free[corners[1]:])[-1])]}
     stage_reports[f"chart/{name}"] = leaf.report
-    leaf.quality = leaflet_quality(leaf, sides.mesh, folded, settings)
+    leaf.quality = leaflet_quality(leaf, sides.mesh, folded, settings, locator=input_locator)
     return leaf
 
 
@@ -778,10 +780,11 @@ def _ray_thickness(mesh: Mesh, points, normals, reach):
     return out
 
 
-def leaflet_quality(leaf: ChartLeaflet, mesh: Mesh, folded: float, settings, n_check: int = 300) -> dict:
+def leaflet_quality(leaf: ChartLeaflet, mesh: Mesh, folded: float, settings, n_check: int = 300,
+                    locator: SurfaceLocator | None = None) -> dict:
     """Self-check of one leaflet's model against its input surface (mm)."""
     surf = leaf.surfaces(None, 40, 80)
-    locator = SurfaceLocator(mesh)
+    locator = locator or SurfaceLocator(mesh)
     # the chart's own surfaces (the rim rows stand a rounded edge in for a shell's end)
     d = np.concatenate([locator.query(surf[side].points[surf[side].point_data["rim"] == 0]).distance
                         for side in ("atrial", "ventricular")])
