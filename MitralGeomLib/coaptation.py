@@ -232,14 +232,21 @@ def tenting_measurements(ring: np.ndarray, leaflets: dict, frame: np.ndarray | N
     v_ann, _ = highest_at(to_uvh(disc_pts)[disc_tris], vert_uvh[:, :2], cell_mm)
     seen = np.isfinite(v_top) & np.isfinite(v_ann) & (vert_uvh[:, 2] >= v_top - 1e-6)
     v_depth = v_ann[seen] - vert_uvh[seen, 2]
+    d_all = np.concatenate([depth[covered], v_depth])
+    # the height: the blanket bridges slits (a modelled closed valve's hairline slit along
+    # the coaptation, where the free edges' rims face up a little below it), and so do
+    # the vertices: one seen from above down a slit (a free edge's rim facing up at its
+    # bottom) counts no deeper than a cell below the bridged blanket over it. The notch
+    # where the leaflets meet, at the slit's top, comes from the coaptation base lines.
+    bridged = annulus_h - _bridge(G, valve_h, covered, cell_mm, slit_mm)
+    if len(v_depth):
+        cells = np.flatnonzero(covered)
+        over = bridged[cells[cKDTree(G[cells]).query(vert_uvh[seen, :2])[1]]]
+        v_depth = np.minimum(v_depth, over + cell_mm)
     if notch_points is not None and len(notch_points):
         notch = to_uvh(np.asarray(notch_points, float))
         n_ann, _ = highest_at(to_uvh(disc_pts)[disc_tris], notch[:, :2], cell_mm)
         v_depth = np.concatenate([v_depth, (n_ann - notch[:, 2])[np.isfinite(n_ann)]])
-    d_all = np.concatenate([depth[covered], v_depth])
-    # the height: the blanket bridges slits (a modelled closed valve's hairline slit along
-    # the coaptation, where the free edges' rims face up a little below it)
-    bridged = annulus_h - _bridge(G, valve_h, covered, cell_mm, slit_mm)
     out["Tenting height"] = float(max(np.concatenate([bridged[covered], v_depth]).max(), 0.0))
     out["Tenting volume"] = float(np.clip(depth[covered], 0, None).sum() * cell)
     out["Billow height"] = float(max(-d_all.min(), 0.0))
@@ -471,7 +478,7 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float) -> dict | No
     -------
     dict with "area" (mm*mm, the mean over both leaflets), "base", "margin" (the first
     leaflet's curves (K, 3), one point per touching column), "notch" (the base points
-    where the columns part over the crest, not side by side: `_across`), "runs" (those
+    where the columns part over the crest, not side by side: `_across`; `_despiked`), "runs" (those
     curves split where columns do not touch: [(base, margin), ...]), "heights" (mm, at points 0.1 mm
     apart along the base line) and "gap" (mm, the median over the touching columns of
     the gap the sides keep where they touch).
@@ -497,8 +504,20 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float) -> dict | No
     heights = cKDTree(margin).query(base_pts)[0]
     return {"area": 0.5 * (area + two[1]), "base": np.array([f[1] for f in found]),
             "margin": np.array([f[2] for f in found]),
-            "notch": np.array([f[1] for f in found if not f[5]]).reshape(-1, 3), "runs": runs, "heights": heights,
+            "notch": _despiked(np.array([f[1] for f in found if not f[5]]).reshape(-1, 3)), "runs": runs,
+            "heights": heights,
             "gap": float(np.median([f[3] for f in found]))}
+
+
+def _despiked(points: np.ndarray, width: int = 5) -> np.ndarray:
+    """Points along a line with single-column spikes removed: each coordinate the median
+    over ``width`` neighbouring points. The notch is the deepest of them: one column whose
+    parting was misplaced (a segmentation's slit, a break in the contact) would set it."""
+    from scipy.ndimage import median_filter
+
+    if len(points) < width:
+        return points
+    return median_filter(points, size=(width, 1), mode="nearest")
 
 
 def _densify(curve: np.ndarray, step: float) -> np.ndarray:

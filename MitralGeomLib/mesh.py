@@ -340,24 +340,31 @@ def join_meshes(meshes) -> Mesh:
 
 def closed_grid_solid(atrial: Mesh, ventricular: Mesh, rows: int, cols: int) -> Mesh:
     """One closed, outward-oriented solid from two sides sampled on the same rows x cols
-    grid (points row-major, the two sides oriented as one surface): the atrial side's
-    points first, then the ventricular side's, joined by a strip of triangles round the
-    grid's boundary.
+    grid (points row-major, triangles on the same grid, each side wound either way): the
+    atrial side's points first, then the ventricular side's, joined by a strip of
+    triangles round the grid's boundary.
 
-    The strip runs each boundary edge the other way from the atrial side's own triangle
-    on it, so the surface is consistently oriented whatever the grid's handedness; only
-    then does the sign of its volume say whether it faces out (the volume of a surface
-    oriented inconsistently depends on where it lies).
+    The ventricular side is wound against the atrial one (in a closed surface the two
+    sides of a sheet face opposite ways) and the strip runs each boundary edge the other
+    way from the atrial side's own triangle on it, so the surface is consistently
+    oriented whatever the grid's handedness; only then does the sign of its volume say
+    whether it faces out (the volume of a surface oriented inconsistently depends on
+    where it lies).
     """
     n = atrial.n_points
+    f = atrial.faces
+    # the same triangle, wound the same way, on both sides: turn the ventricular one over
+    first = ventricular.faces[0]
+    same = np.any(np.all(f == first, axis=1) | np.all(f == np.roll(first, 1), axis=1)
+                  | np.all(f == np.roll(first, 2), axis=1))
+    vent_faces = ventricular.faces[:, ::-1] if same else ventricular.faces
     idx = np.arange(n).reshape(rows, cols)
     ring = np.concatenate([idx[0, :], idx[1:, -1], idx[-1, -2::-1], idx[-2:0:-1, 0]])
     nxt = np.roll(ring, -1)
     strip = np.concatenate([np.stack([ring, nxt, nxt + n], 1), np.stack([ring, nxt + n, ring + n], 1)])
-    f = atrial.faces
     # does an atrial triangle already run the first boundary edge as ring[0] -> nxt[0]?
     forward = np.any((f == ring[0]) & (np.roll(f, -1, axis=1) == nxt[0]))
-    faces = np.vstack([atrial.faces, ventricular.faces + n, strip[:, ::-1] if forward else strip])
+    faces = np.vstack([f, vent_faces + n, strip[:, ::-1] if forward else strip])
     solid = Mesh(np.vstack([atrial.points, ventricular.points]), faces)
     if solid.signed_volume() < 0:
         solid = Mesh(solid.points, faces[:, ::-1])

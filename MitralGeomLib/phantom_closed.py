@@ -532,6 +532,39 @@ class LeafletTruth:
         """(2, 3) the annulus arc's ends (t = 0, t = 1)."""
         return self.mid_sheet(0.0, np.array([0.0, 1.0]))
 
+    def _conormal(self, s, t, along, inward, h):
+        """Unit outward conormal at (s, t) of the edge running along chart direction
+        ``along`` (in the sheet, square to the edge; ``inward`` points into the chart)."""
+        m = self.mid_sheet(s, t)
+        b = np.cross(self.mid_sheet(s + h * along[0], t + h * along[1]) - m, self.normal(s, t))
+        b /= np.linalg.norm(b, axis=-1, keepdims=True)
+        into = self.mid_sheet(s + h * inward[0], t + h * inward[1]) - m
+        return np.where((np.einsum("...i,...i->...", b, into) > 0)[..., None], -b, b)
+
+    def tip_arc(self, n: int = 2000, n_corner: int = 24) -> np.ndarray:
+        """The annulus arc on the tip of the leaflet's rounded edge, as the package traces
+        rims: half a thickness out from the mid-sheet's edge along its outward conormal
+        (the cap lies in the plane of the normal and the conormal; chart lines need not
+        cross the edge square). At each commissure the cap turns round the leaflet's
+        corner from the annulus' conormal to the commissural edge's; the arc runs round
+        it to the diagonal, where the two edges meet. (n + 2 (n_corner - 1), 3), t = 0 to 1."""
+        h = 1e-4
+        t = np.linspace(0, 1 - h, n)
+        zero = np.zeros(n)
+        arc = self.mid_sheet(zero, t) + 0.5 * self.thickness(zero, t)[:, None] * \
+            self._conormal(zero, t, (0.0, 1.0), (1.0, 0.0), h)
+
+        def corner(t0, side):
+            s0, t0 = np.zeros(1), np.array([t0])
+            out_s = self._conormal(s0, t0, (0.0, 1.0), (1.0, 0.0), h)[0]  # the annulus edge's
+            out_t = self._conormal(s0, t0, (1.0, 0.0), (0.0, -side), h)[0]  # the commissural edge's
+            angle = np.linspace(0.0, 0.25 * np.pi, n_corner)[1:, None]  # annulus conormal to the diagonal
+            d = np.cos(angle) * out_s + np.sin(angle) * out_t
+            d /= np.linalg.norm(d, axis=1, keepdims=True)
+            return self.mid_sheet(s0, t0)[0] + 0.5 * self.thickness(s0, t0)[0] * d
+
+        return np.vstack([corner(0.0, -1.0)[::-1], arc, corner(1.0 - h, 1.0)])
+
     @property
     def area(self) -> float:
         """Mid-sheet area (mm^2), midpoint rule on a 400 x 400 chart grid (~1e-5 relative)."""
@@ -587,6 +620,15 @@ class ClosedValveTruth:
         from .measures import ring_measurements
 
         return ring_measurements(self.annulus_ring(n), frame=self.frame)
+
+    def tip_ring(self, n: int = 2000) -> np.ndarray:
+        """The annulus ring as the package traces it from leaflets given apart: the
+        leaflets' `LeafletTruth.tip_arc` joined (`measures.join_arcs`), closed (last point
+        not repeated). It lies about half a thickness outside `annulus_ring`, the
+        mid-sheet's edge."""
+        from .measures import join_arcs
+
+        return join_arcs([self.leaflets[k].tip_arc(n) for k in self.names], max_gap_fraction=0.25)
 
     @property
     def neighbours(self) -> list:

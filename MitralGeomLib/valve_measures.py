@@ -176,19 +176,19 @@ def valve_measurements(model) -> dict:
         # part over the crest (not where two part side by side where a third meets them)
         notch = np.vstack([n for _, _, n in lines.values()]) if lines else None
         tenting = tenting_measurements(ring, {n: s["atrial"] for n, s in per.items()}, frame, notch_points=notch)
+        # Three leaflets: tenting and billow volumes and the billow height are reported
+        # (within 1.4% / 0.005 mm on the three-leaflet phantom); the pairs' coaptation is
+        # not, nor the tenting height, whose notch comes from the coaptation base lines.
+        # There the charts of the two leaflets meeting at the high (posterior) commissure
+        # run their free edge up to the annulus, so their commissural edges, meeting
+        # end-on, count as coaptation (septal-posterior base line 94% long, margin 40%,
+        # heights down to 0), and their base points lie up to 0.5 mm too deep near the
+        # centre; there too the slanting chart columns enter the contact from the side
+        # (maximum and 75th-90th percentile heights 0.3-0.4 mm low): no numbers rather
+        # than wrong ones.
         if len(leaves) > 2:
-            # billow on the three-leaflet phantom: volume +15%, height +0.09 mm, not yet
-            # understood: left out rather than reported wrong
-            tenting = {k: v for k, v in tenting.items() if not k.startswith("Billow")}
+            tenting.pop("Tenting height", None)
         out.update(tenting)
-        # Three leaflets: tenting is reported (within 0.06 mm on the three-leaflet phantom),
-        # the pairs' coaptation is not. There the charts of the two leaflets meeting at the
-        # high (posterior) commissure run their free edge up to the annulus, so their
-        # commissural edges, meeting end-on, count as coaptation (septal-posterior base
-        # line 94% long, margin 40%, heights down to 0); and near the centre the slanting
-        # chart columns enter the contact from the side, short of the corner the pair's
-        # top edge runs to (maximum and 75th-90th percentile heights 0.3-0.4 mm low): no
-        # numbers rather than wrong ones.
         if len(leaves) == 2:
             out.update(coapt)
 

@@ -27,46 +27,10 @@ def _truth_lookup(leaf_truth, n: int = 200):
     return cKDTree(leaf_truth.mid_sheet(S.ravel(), T.ravel())), S.ravel(), T.ravel()
 
 
-def _tip_arc(leaf_truth, n: int = 2000, n_corner: int = 24):
-    """The truth annulus arc as the package traces rims: on the tip of the leaflet's rounded
-    edge, half a thickness out from the mid-sheet's edge along the edge's outward conormal
-    (in the sheet, square to the edge: the phantom's cap lies in the plane of the normal
-    and the conormal, and its chart lines need not cross square). At each commissure the
-    cap turns round the leaflet's corner, from the annulus' conormal to the commissural
-    edge's; the arc runs round it to the diagonal, where the two edges meet."""
-    h = 1e-4
-
-    def conormal(s, t, along, inward):
-        """Unit outward conormal at (s, t) of the edge running along chart direction ``along``."""
-        tangent = leaf_truth.mid_sheet(s + h * along[0], t + h * along[1]) - leaf_truth.mid_sheet(s, t)
-        b = np.cross(tangent, leaf_truth.normal(s, t))
-        b /= np.linalg.norm(b, axis=-1, keepdims=True)
-        into = leaf_truth.mid_sheet(s + h * inward[0], t + h * inward[1]) - leaf_truth.mid_sheet(s, t)
-        return np.where((np.einsum("...i,...i->...", b, into) > 0)[..., None], -b, b)
-
-    t = np.linspace(0, 1 - h, n)
-    zero = np.zeros(n)
-    arc = leaf_truth.mid_sheet(zero, t) + 0.5 * leaf_truth.thickness(zero, t)[:, None] * \
-        conormal(zero, t, (0.0, 1.0), (1.0, 0.0))
-
-    def corner(t0, side):
-        s0, t0 = np.zeros(1), np.array([t0])
-        c = leaf_truth.mid_sheet(s0, t0)[0]
-        out_s = conormal(s0, t0, (0.0, 1.0), (1.0, 0.0))[0]  # the annulus edge's
-        out_t = conormal(s0, t0, (1.0, 0.0), (0.0, -side))[0]  # the commissural edge's
-        angle = np.linspace(0.0, 0.25 * np.pi, n_corner)[1:, None]  # annulus conormal to the diagonal
-        d = np.cos(angle) * out_s + np.sin(angle) * out_t
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        return c + 0.5 * leaf_truth.thickness(s0, t0)[0] * d
-
-    return np.vstack([corner(0.0, -1.0)[::-1], arc, corner(1.0 - h, 1.0)])
-
-
 def _truth_ring_measurements(truth):
-    from MitralGeomLib.measures import join_arcs, ring_measurements
+    from MitralGeomLib.measures import ring_measurements
 
-    ring = join_arcs([_tip_arc(truth.leaflets[n]) for n in truth.names], max_gap_fraction=0.25)
-    return ring_measurements(ring, truth.frame)
+    return ring_measurements(truth.tip_ring(), truth.frame)
 
 
 def _compare(model, truth):
@@ -80,7 +44,7 @@ def _compare(model, truth):
         m, _, thick = leaf.mid_sheet(s.ravel(), t.ravel())
         d, j = tree.query(m)
         err = thick - tr.thickness(S[j], T[j])
-        arc = cKDTree(_tip_arc(tr)).query(leaf.annulus_curve)[0]
+        arc = cKDTree(tr.tip_arc()).query(leaf.annulus_curve)[0]
         out[name] = {"thickness_rms_mm": float(np.sqrt(np.mean(err ** 2))), "mid_sheet_mm": float(np.median(d)),
                      "annulus_mean_mm": float(arc.mean())}
     meas, ref = model.measurements(), _truth_ring_measurements(truth)

@@ -464,7 +464,10 @@ def test_closed_phantom_analysed(closed_valve):
     print("\nclosed phantom (model / truth):", {k: (round(got[k], 3), round(v, 3)) for k, (v, _) in rows.items()})
     for key, (v, rel) in rows.items():
         assert abs(got[key] / v - 1) < rel, (key, got[key], v)
-    assert abs(got["Tenting height"] - FAMILY["flat_saddle"].coaptation_depth_mm) < 0.3  # measured 0.18
+    # the notch from the coaptation base line, on this coarse input: measured 0.31 mm deep
+    # (0.13 mm on the finer input of the family test below at default settings)
+    assert abs(got["Tenting height"] - _truth_tenting(ph)["Tenting height"]) < 0.35
+    # volumes: see test_ring_height_at_fe_resolution (this coarse input's ring is 0.12 mm high)
     for key in ("Tenting volume", "Billow volume", "Billow height", f"{pre} area (3D)", f"{pre} margin line length"):
         assert got[key] > 0, key
     # halves and quadrants tile the annulus; per-leaflet volumes add up
@@ -474,11 +477,61 @@ def test_closed_phantom_analysed(closed_valve):
 
 def _truth_tenting(ph, n=400):
     """Tenting and billow of the construction itself: its leaflet solids against its
-    ring, the notch at the top of its coaptation band (the base line)."""
+    annulus ring as the package traces it (`tip_ring`, the rims' tips, half a thickness
+    outside the mid-sheet's edge: the ring the ring quantities are checked against too),
+    the notch at the top of its coaptation band (the base line)."""
     tr = ph.truth
     t = np.linspace(0, 1, n)
     notch = np.vstack([leaf.atrial(leaf.band_start(t), t) for leaf in tr.leaflets.values()])
-    return tenting_measurements(tr.annulus_ring(720), ph.leaflets, tr.frame, notch_points=notch)
+    return tenting_measurements(tr.tip_ring(), ph.leaflets, tr.frame, notch_points=notch)
+
+
+#: The model's annulus ring lies within this height (mm, mean along the valve axis) of the
+#: truth's (measured 0.007-0.015 mm), and its atrial sides within a third of it (their mean
+#: height error over the orifice, measured 0.003-0.005 mm). A volume against the annulus
+#: surface is known to 1% plus that height times the orifice's area.
+RING_HEIGHT_MM = 0.02
+SIDES_HEIGHT_MM = 0.007
+
+
+def _ring_height_error(model, truth) -> float:
+    """Mean height (mm, along the truth valve axis) of the model's annulus ring above the
+    truth's tip ring at its nearest points."""
+    ring, _ = model.annulus_ring()
+    tip = resample_closed(truth.tip_ring(), 7200)
+    nearest = tip[cKDTree(tip).query(ring)[1]]
+    return float(np.mean(truth.to_valve(ring)[:, 2] - truth.to_valve(nearest)[:, 2]))
+
+
+def _check_tenting_and_billow(model, got, ph):
+    """Tenting / billow volumes (all and per leaflet) and the billow height through the
+    analysed model against the construction's (`_truth_tenting`).
+
+    A volume between the leaflets and the annulus surface moves by the area of the orifice
+    times any mean height error of either: 0.01 mm is 6.5 mm^3, 3% of the default shape's
+    tenting volume. So the model's atrial sides are measured against the truth ring too,
+    and held within 1% plus SIDES_HEIGHT_MM over the orifice; through the model's own ring,
+    whose mean height error is asserted, within 1% plus RING_HEIGHT_MM. The billow height
+    within 0.1 mm. Returns {quantity: (error through the model, error on the truth ring)}."""
+    tr = ph.truth
+    truth = _truth_tenting(ph)
+    surf = model.surfaces()
+    on_truth_ring = tenting_measurements(tr.tip_ring(), {n: surf[f"{n}/atrial"] for n in tr.names}, tr.frame)
+    dz = _ring_height_error(model, tr)
+    assert abs(dz) < RING_HEIGHT_MM, dz
+    area = got["Annulus area (2D)"]
+    errors = {}
+    for key, v in truth.items():
+        if "volume" not in key and key != "Billow height":
+            continue
+        errors[key] = (round(got[key] - v, 3), round(on_truth_ring[key] - v, 3))
+        if "volume" in key:
+            assert abs(on_truth_ring[key] - v) < 0.01 * v + SIDES_HEIGHT_MM * area, (key, on_truth_ring[key], v)
+            assert abs(got[key] - v) < 0.01 * v + RING_HEIGHT_MM * area, (key, got[key], v)
+        else:
+            assert abs(got[key] - v) < 0.1, (key, got[key], v)
+    print(f"  ring height error {dz:+.4f} mm, orifice {area:.0f} mm^2; errors (model, on the truth ring):", errors)
+    return errors
 
 
 #: The chart resolves half-wavelengths of 0.75 mm (the default 1.5 mm smears the crest the
@@ -516,20 +569,21 @@ def test_closed_family_analysed_coaptation_and_tenting(shape):
         assert abs(got[key] - v) <= max(tol, 0.01 * abs(v)), (key, got[key], v)
     for key in ("base line length", "margin line length"):
         assert abs(got[f"{pre} {key}"] / band[key] - 1) < 0.05, (key, got[f"{pre} {key}"], band[key])
+    _check_tenting_and_billow(model, got, ph)
     # contact within the model's own error: the sides it finds touching are that close
     p95 = max(q["reconstruction_p95_mm"] for q in model.quality.values())
     assert got["Coaptation contact tolerance"] < 0.5 and got[f"{pre} leaflet distance (median)"] < p95
 
 
 def test_three_leaflet_phantom_analysed_tenting():
-    """The three-leaflet closed phantom analysed leaflet by leaflet: tenting against the
-    construction. Each leaflet's band hangs from its arms of the Y, rounded into its own
-    sector at the centre; the band's top lies deepest there, coaptation_depth_mm below
-    the valve frame's z = 0 (the leaflets' corners 0.4 mm from the Y's centre, where no
-    pair touches), so the truth is the band tops' largest depth below the annulus
-    surface: 6.23 mm here (`_truth_tenting`, the construction's own solids and band tops,
-    gives the same). Measured: within 0.06 mm, the volume within 0.4%. The pairs' coaptation is not
-    reported for three leaflets (see `valve_measures`)."""
+    """The three-leaflet closed phantom analysed leaflet by leaflet (default settings):
+    tenting and billow volumes, per leaflet too, and the billow height against the
+    construction (`_check_tenting_and_billow`; measured: billow height within 0.005 mm,
+    volumes within 1.4%, the ring's height error 0.015 mm). The truth's tenting height,
+    checked here against a direct computation: each leaflet's band hangs from its arms of
+    the Y, rounded into its own sector at the centre, its top deepest there; so the
+    height is the band tops' largest depth below the annulus surface, 6.18 mm. The model's
+    is not reported for three leaflets, nor the pairs' coaptation (see `valve_measures`)."""
     from MitralGeomLib.coaptation import highest_at
     from MitralGeomLib.measures import minimal_surface
 
@@ -540,19 +594,65 @@ def test_three_leaflet_phantom_analysed_tenting():
     t = np.linspace(0, 1, 4001)
     tops = tr.to_valve(np.vstack([leaf.atrial(leaf.band_start(t), t) for leaf in tr.leaflets.values()]))
     assert tops[:, 2].min() == pytest.approx(-shape.coaptation_depth_mm, abs=0.01)
-    disc, tris = minimal_surface(resample_closed(tr.to_valve(tr.annulus_ring(720)), 180))
+    disc, tris = minimal_surface(resample_closed(tr.to_valve(tr.tip_ring()), 180))
     depth = float(np.nanmax(highest_at(disc[tris], tops[:, :2], 0.25)[0] - tops[:, 2]))
-    truth = {k: v for k, v in _truth_tenting(ph).items() if "Tenting" in k}
+    truth = _truth_tenting(ph)
     assert truth["Tenting height"] == pytest.approx(depth, abs=0.01)
-    truth["Tenting height"] = depth
-    got = mg.analyze(ph.leaflets, FINE_CHART).measurements()
-    print("\nthree leaflets (model / truth):", {k: (round(got[k], 3), round(v, 3)) for k, v in truth.items()})
-    assert abs(got["Tenting height"] - truth["Tenting height"]) <= max(0.1, 0.01 * truth["Tenting height"])
-    assert abs(got["Tenting volume"] / truth["Tenting volume"] - 1) < 0.01
+    model = mg.analyze(ph.leaflets, CHART)
+    got = model.measurements()
+    print("\nthree leaflets (model / truth):", {k: (round(got.get(k, np.nan), 3), round(v, 3)) for k, v in truth.items()})
+    _check_tenting_and_billow(model, got, ph)
     names = tuple(tr.leaflets)
-    assert sum(got[f"Tenting volume - {n}"] for n in names) == pytest.approx(got["Tenting volume"])
-    # not yet right for three leaflets: left out rather than reported wrong
-    assert not [k for k in got if k.startswith(("Coaptation", "Billow"))]
+    for kind in ("Tenting", "Billow"):
+        assert sum(got[f"{kind} volume - {n}"] for n in names) == pytest.approx(got[f"{kind} volume"])
+    # not yet right for three leaflets: left out rather than reported wrong (the tenting
+    # height's notch comes from the coaptation base lines)
+    assert not [k for k in got if k.startswith("Coaptation") or k == "Tenting height"]
+
+
+def test_label_map_route_tenting_and_billow_heights():
+    """The default closed phantom voxelised at 0.5 mm, surfaces from the label maps: the
+    tenting and billow heights within half a voxel of the construction's (measured -0.08 /
+    +0.05 mm). The leaflets' surfaces keep a slit about a voxel wide between them: a free
+    edge's rim seen down it (it set the tenting height at 11.7 mm) and one misplaced
+    column's parting (7.6 mm) are not the notch."""
+    from MitralGeomLib import imaging
+    from MitralGeomLib.phantom_closed import closed_phantom_labelmap
+
+    ph = make_closed_phantom(FAMILY["default"])
+    image, labels = closed_phantom_labelmap(ph, spacing=0.5)
+    got = mg.analyze(imaging.label_surfaces(image, labels), CHART).measurements()
+    truth = _truth_tenting(ph)
+    print("\nlabel maps (model / truth):", {k: (round(got[k], 3), round(truth[k], 3))
+                                            for k in ("Tenting height", "Billow height")})
+    for key in ("Tenting height", "Billow height"):
+        assert abs(got[key] - truth[key]) < 0.25, (key, got[key], truth[key])
+
+
+@pytest.mark.xfail(strict=True, reason="known defect: on FE-resolution input (columns 1 mm apart, "
+                   "4-segment rounded edges) the traced annulus ring lies 0.12 mm high, which moves "
+                   "tenting and billow volumes by 8-17%")
+def test_ring_height_at_fe_resolution():
+    """The annulus ring's mean height error on a closed phantom at FE resolution (~5k
+    triangles a leaflet): within RING_HEIGHT_MM, as on finer input (0.007-0.015 mm), so that
+    the volumes against the annulus surface hold (`_check_tenting_and_billow`)."""
+    from MitralGeomLib.phantom_closed import resolution_for
+
+    ph = make_closed_phantom(FAMILY["flat_saddle"], **resolution_for(5000))
+    model = mg.analyze(ph.leaflets, CHART)
+    assert abs(_ring_height_error(model, ph.truth)) < RING_HEIGHT_MM
+
+
+def test_billowing_phantom_analysed_tenting_and_billow():
+    """The billowing closed phantom (billow_mm = 5: the bodies bulge 5.6 mm above the annulus), default
+    settings: billow height, tenting and billow volumes against the construction
+    (`_check_tenting_and_billow`; measured: height within 0.003 mm, volumes within 0.3%,
+    tenting +3.3%, the ring's height error 0.01 mm)."""
+    ph = make_closed_phantom(FAMILY["billowing"], n_s=60, n_t=120, n_cap=8)
+    model = mg.analyze(ph.leaflets, CHART)
+    got = model.measurements()
+    _check_tenting_and_billow(model, got, ph)
+    assert got["Billow height"] > 4.0
 
 
 def test_given_annulus_from_a_slicerheart_markups_file(closed_valve, tmp_path):

@@ -142,11 +142,13 @@ def test_bad_inputs_give_clear_errors(tmp_path):
         m.submesh(np.arange(m.n_faces) < 100)[0].genus()
 
 
+@pytest.mark.parametrize("same_winding", [False, True])
 @pytest.mark.parametrize("handedness", [1, -1])
 @pytest.mark.parametrize("shift", [(0.0, 0.0, 0.0), (100.0, 0.0, 0.0), (-60.0, 0.0, 0.0), (0.0, 0.0, -100.0)])
-def test_closed_grid_solid_is_closed_outward_anywhere(handedness, shift):
-    """Two sides of a curved sheet on one grid, of either handedness and anywhere in space,
-    join into one consistently oriented, outward solid of the sheet's volume."""
+def test_closed_grid_solid_is_closed_outward_anywhere(handedness, shift, same_winding):
+    """Two sides of a curved sheet on one grid, of either handedness, anywhere in space,
+    each facing out or both wound alike (as two copies of one grid), join into one
+    consistently oriented, outward solid of the sheet's volume."""
     from MitralGeomLib.mesh import Mesh, closed_grid_solid, grid_faces
 
     rows, cols, radius, thick = 12, 30, 15.0, 1.0
@@ -162,6 +164,8 @@ def test_closed_grid_solid_is_closed_outward_anywhere(handedness, shift):
     probe = outer.face_normals()[0] @ (outer.points[outer.faces[0]].mean(axis=0) - np.asarray(shift))[[0, 1, 2]]
     if probe < 0:  # this handedness winds the grid the other way: keep the sides outward
         outer, inner = Mesh(outer.points, faces[:, ::-1]), Mesh(inner.points, faces)
+    if same_winding:
+        inner = Mesh(inner.points, outer.faces)
     solid = closed_grid_solid(outer, inner, rows, cols)
     f = solid.faces
     directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
