@@ -509,7 +509,7 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float) -> dict | No
             "gap": float(np.median([f[3] for f in found]))}
 
 
-def _despiked(points: np.ndarray, width: int = 5) -> np.ndarray:
+def _despiked(points: np.ndarray, width: int = 9) -> np.ndarray:
     """Points along a line with single-column spikes removed: each coordinate the median
     over ``width`` neighbouring points. The notch is the deepest of them: one column whose
     parting was misplaced (a segmentation's slit, a break in the contact) would set it."""

@@ -24,12 +24,7 @@ def rim_curve(sides: LeafletSides) -> np.ndarray:
     mesh = sides.mesh
     # 720 points: a rim of 100 mm every 0.14 mm, finer than the noise the tip fit averages
     loop = smooth_curve(mesh.points[sides.rim], closed=True, harmonics=64, n=720)
-    vertex_normal = np.zeros((mesh.n_points, 3))
-    for k in range(3):
-        np.add.at(vertex_normal, mesh.faces[:, k], sides.sheet_normal)
-    tree_all = cKDTree(mesh.points)
-    normal = vertex_normal[tree_all.query(loop)[1]]
-    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+    normal = _edge_normals(sides, loop)
     dots = np.abs(np.einsum("ij,ij->i", mesh.face_normals(), sides.sheet_normal))
     cap = np.unique(mesh.faces[dots < 0.8].ravel())
     if len(cap) < 10:
@@ -47,8 +42,56 @@ def rim_curve(sides: LeafletSides) -> np.ndarray:
         if (loop[k] - inner) @ out_dir[k] < 0:
             out_dir[k] *= -1
     window = max(1.5 * sides.thickness_mm, 4.0 * float(np.mean(np.linalg.norm(np.diff(loop, axis=0), axis=1))))
-    tips = fit_cap_tips(loop, normal, out_dir, mesh.points[cap], cKDTree(mesh.points[cap]), window, len(loop))
+    tips = fit_cap_tips(loop, normal, out_dir, mesh.points[cap], cKDTree(mesh.points[cap]), window, len(loop),
+                        cap_radius_mm=0.5 * sides.thickness_mm)
     return smooth_curve(tips, closed=True, harmonics=64)
+
+
+def _edge_normals(sides: LeafletSides, loop: np.ndarray) -> np.ndarray:
+    """The sheet's unit normal (towards the atrial side) at each rim point, from the two
+    sides' own triangles next to the rim: per side the mean of its outward normals (the
+    ventricular ones turned over), weighted by area and closeness (Gaussian, half a
+    thickness wide), then the two sides' alike.
+
+    The tip of the rounded edge is the cap's extreme across the rim, square to this
+    normal: a normal tilted by a few degrees slides the tip round the cap by half the
+    thickness times the tilt. The sheet normal estimate (`sheet.sheet_normals`) averages
+    over a few thicknesses, so where the leaflet curves towards its edge it is tilted
+    there (5 deg median on FE-resolution phantoms, putting their annulus 0.04 mm high;
+    1 deg from the sides). Where a side has no triangle near, the sheet normal is kept.
+    """
+    from .sheet import ATRIAL, VENTRICULAR
+
+    mesh = sides.mesh
+    vertex_normal = np.zeros((mesh.n_points, 3))
+    for k in range(3):
+        np.add.at(vertex_normal, mesh.faces[:, k], sides.sheet_normal)
+    fallback = vertex_normal[cKDTree(mesh.points).query(loop)[1]]
+    fallback /= np.maximum(np.linalg.norm(fallback, axis=1, keepdims=True), 1e-300)
+    cross = mesh.face_cross()
+    unit = cross / np.maximum(np.linalg.norm(cross, axis=1), 1e-300)[:, None]
+    centroids = mesh.face_centroids()
+    width = sides.thickness_mm
+    per_side = []
+    for label, sign in ((ATRIAL, 1.0), (VENTRICULAR, -1.0)):
+        # the side proper: a cap's triangles face across the rim
+        sel = (sides.labels == label) & (sign * np.einsum("ij,ij->i", unit, sides.sheet_normal) > 0.8)
+        if not sel.any():
+            return fallback
+        centres, signed = centroids[sel], sign * cross[sel]
+        n = np.zeros((len(loop), 3))
+        for k, idx in enumerate(cKDTree(centres).query_ball_point(loop, 2.0 * width)):
+            if idx:
+                d2 = np.sum((centres[idx] - loop[k]) ** 2, axis=1)
+                n[k] = (np.exp(-0.5 * d2 / (0.5 * width) ** 2)[:, None] * signed[idx]).sum(axis=0)
+        per_side.append(n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300))
+    # each side alike: the nearer side's triangles must not outweigh the other's
+    both = per_side[0] + per_side[1]
+    ok = (np.linalg.norm(per_side[0], axis=1) > 0.5) & (np.linalg.norm(per_side[1], axis=1) > 0.5) & \
+        (np.einsum("ij,ij->i", both, fallback) > 0)
+    out = fallback.copy()
+    out[ok] = both[ok] / np.linalg.norm(both[ok], axis=1, keepdims=True)
+    return out
 
 
 def at_fractions(curve: np.ndarray, fractions) -> np.ndarray:

@@ -127,12 +127,25 @@ def _tips_of(sq, curve, pts, tree, window_mm, max_points):
     return fit_cap_tips(curve, n, t_u, pts, tree, window_mm, max_points)
 
 
-def fit_cap_tips(curve, normals, across, pts, tree, window_mm: float, max_points: int) -> np.ndarray:
+#: Cap vertices a tip fit along and across the rim needs (six unknowns, with some to spare).
+MIN_CAP_POINTS = 10
+
+
+def fit_cap_tips(curve, normals, across, pts, tree, window_mm: float, max_points: int,
+                 cap_radius_mm: float | None = None) -> np.ndarray:
     """Move each curve point to the tip of the rounded cap around it (see `cap_tips`).
 
     ``normals`` (K, 3) are the sheet's normal at each point and ``across`` (K, 3) the
     in-sheet direction across the rim (its sign is found from the data); ``pts`` the cap
     vertices and ``tree`` their KD-tree.
+
+    With ``cap_radius_mm`` (the cap's radius, half the leaflet's thickness) a point with
+    fewer than `MIN_CAP_POINTS` (but at least 5) cap vertices in the window (a coarse
+    mesh's rounded edge: a few vertices round it, columns far apart) is fitted across the
+    cap only, ``u = a + b v + c v^2``, and the fit kept only if its curvature is that of
+    such a cap (within a factor of two) and its vertices within a tenth of the radius of
+    it. Without it such points keep their place. With it no point moves more than sqrt(2)
+    radii (from anywhere on a half-round cap its tip is no farther).
     """
     if len(curve) < 3:
         return curve
@@ -148,27 +161,38 @@ def fit_cap_tips(curve, normals, across, pts, tree, window_mm: float, max_points
     t_u /= np.maximum(np.linalg.norm(t_u, axis=1, keepdims=True), 1e-12)
     neighbourhoods = tree.query_ball_point(curve, window_mm)
     out = curve.copy()
-    sigma_w = 0.5 * window_mm
     for k, idx in enumerate(neighbourhoods):
-        if len(idx) < 10:
+        sparse = len(idx) < MIN_CAP_POINTS
+        if sparse and (cap_radius_mm is None or len(idx) < 5):
             continue
         rel = pts[idx] - curve[k]
         u, v, w = rel @ t_u[k], rel @ n[k], rel @ t_w[k]
-        weight = np.exp(-0.5 * (w / sigma_w) ** 2)
-        design = np.stack([np.ones_like(u), v, v * v, w, w * w, v * w])
+        weight = np.exp(-0.5 * (w / (0.5 * window_mm)) ** 2)
+        # a sparse cap: across it only (the window spans a few columns of it)
+        design = np.stack([np.ones_like(u), v, v * v] if sparse else [np.ones_like(u), v, v * v, w, w * w, v * w])
         weighted = design * weight
         try:
-            a, b, c = np.linalg.solve(weighted @ design.T, weighted @ u)[:3]
+            coef = np.linalg.solve(weighted @ design.T, weighted @ u)
         except np.linalg.LinAlgError:
             continue
+        a, b, c = coef[:3]
         if abs(c) < 1e-9:
             continue
+        if sparse:
+            # a cap: its curvature, and the few vertices on the parabola (a noisy side's
+            # vertices, taken for a cap's, are not)
+            misfit = np.sqrt(np.average((coef @ design - u) ** 2, weights=weight))
+            if not 0.5 <= 2.0 * cap_radius_mm * abs(c) <= 2.0 or misfit > 0.1 * cap_radius_mm:
+                continue
         v_tip = -b / (2 * c)
         if not (v.min() <= v_tip <= v.max()):
             continue
         u_tip = a - b * b / (4 * c)
         # A cap bulges outwards: the tip is the extreme of u, on the side the cap faces.
         if np.sign(u_tip - u.mean()) != -np.sign(c) or abs(u_tip) > window_mm:
+            continue
+        # from anywhere on a half-round cap its tip is at most sqrt(2) radii away
+        if cap_radius_mm is not None and np.hypot(u_tip, v_tip) > np.sqrt(2.0) * cap_radius_mm:
             continue
         out[k] = curve[k] + u_tip * t_u[k] + v_tip * n[k]
     return out

@@ -177,7 +177,7 @@ def valve_measurements(model) -> dict:
         notch = np.vstack([n for _, _, n in lines.values()]) if lines else None
         tenting = tenting_measurements(ring, {n: s["atrial"] for n, s in per.items()}, frame, notch_points=notch)
         # Three leaflets: tenting and billow volumes and the billow height are reported
-        # (within 1.4% / 0.005 mm on the three-leaflet phantom); the pairs' coaptation is
+        # (within 1% / 0.005 mm on the three-leaflet phantom); the pairs' coaptation is
         # not, nor the tenting height, whose notch comes from the coaptation base lines.
         # There the charts of the two leaflets meeting at the high (posterior) commissure
         # run their free edge up to the annulus, so their commissural edges, meeting
