@@ -496,7 +496,14 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float) -> dict | No
     if one is None or two is None:
         return None
     found, area = one
-    runs = _runs(found)
+    # Each column's base is found on its own, a parting's error its own too (a few
+    # hundredths of a millimetre in the gap move it by tenths where the leaflets part at
+    # a grazing angle); the base line itself is smooth at the column spacing: smoothed over
+    # half a thickness, its jitter does not add to its length.
+    from .leaflet_rims import smooth_arc
+
+    half = 0.5 * float(np.median(first["surfaces"]["medial"].point_data["thickness"]))
+    runs = [(smooth_arc(b, half) if len(b) >= 5 else b, m) for b, m in _runs(found)]
     # SlicerHeart's height: from each point of the base line (evenly spaced along it) to
     # the closest point of the margin line
     margin = np.vstack([_densify(m, 0.05) for _, m in runs])

@@ -547,11 +547,11 @@ def test_closed_family_analysed_coaptation_and_tenting(shape):
     modelled sides touch, and tenting, against the construction's own band and notch.
 
     Heights (mean, max, 50th-90th percentiles) and the tenting height within 1% or 0.15 mm
-    (measured: within 0.13 mm; the margin follows the traced rim tip, 0.05-0.1 mm high).
+    (measured: within 0.14 mm; the margin follows the traced rim tip, 0.05-0.1 mm high).
     The lowest heights lie in the last millimetre at each commissure, where the chart
     stops a rim band short of the commissural edge and the sides keep gaps of 0.1-0.2 mm
     (the model's error there): min, 10th and 25th percentiles within 0.5 mm (measured
-    within 0.23 mm), the lines' lengths within 5% (measured within 3.4%)."""
+    within 0.25 mm), the lines' lengths within 5% (measured within 3.3%)."""
     ph = make_closed_phantom(FAMILY[shape], n_s=60, n_t=120, n_cap=8)
     model = mg.analyze(ph.leaflets, FINE_CHART)
     got = model.measurements()
@@ -615,7 +615,7 @@ def test_three_leaflet_phantom_analysed_tenting():
 def test_label_map_route_tenting_and_billow_heights(shape):
     """Closed phantoms voxelised at 0.5 mm, surfaces from the label maps: the billow height
     within half a voxel of the construction's (measured +0.05 / +0.04 mm), the tenting
-    height within 1.5 voxels (measured -0.40 / +0.63 mm). The leaflets' surfaces keep a
+    height within 1.5 voxels (measured -0.40 / +0.63 mm), the coaptation as below. The leaflets' surfaces keep a
     slit about a voxel wide between them: a free edge's rim seen down it set the tenting
     height at 11.7 mm, and single misplaced columns' partings at 7.6 mm; they are no longer
     the notch. What is left is where the coaptation base is found: the leaflets part at a
@@ -632,6 +632,13 @@ def test_label_map_route_tenting_and_billow_heights(shape):
                                             for k in ("Tenting height", "Billow height")})
     for key, bound in (("Tenting height", 0.75), ("Billow height", 0.25)):
         assert abs(got[key] - truth[key]) < bound, (key, got[key], truth[key])
+    # the coaptation, same limits: mean height within half a voxel (measured +0.15 / +0.01
+    # mm), the base line's length within 12% (+9.5 / -1.2%; each column's base is found on
+    # its own, and the line is smoothed over half a thickness: it was +23%)
+    pre = "Coaptation anterior - posterior"
+    band = _band_truth(ph.truth.leaflets["anterior"])
+    assert abs(got[f"{pre} height (mean)"] - band["heights"].mean()) < 0.25
+    assert abs(got[f"{pre} base line length"] / band["base line length"] - 1) < 0.12
 
 
 @pytest.mark.parametrize("shape", ["flat_saddle", "default"])
