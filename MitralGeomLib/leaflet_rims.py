@@ -47,6 +47,12 @@ def rim_curve(sides: LeafletSides) -> np.ndarray:
     return smooth_curve(tips, closed=True, harmonics=64)
 
 
+#: Cosine of the largest angle between the two sides' normals next to a rim point for their
+#: mean to be used: beyond it (a leaflet's corner, a cut across it) the sides there are
+#: not parallel, and their mean is no normal of the sheet.
+MAX_TILT_COS = float(np.cos(np.radians(60.0)))
+
+
 def _edge_normals(sides: LeafletSides, loop: np.ndarray) -> np.ndarray:
     """The sheet's unit normal (towards the atrial side) at each rim point, from the two
     sides' own triangles next to the rim: per side the mean of its outward normals (the
@@ -58,7 +64,8 @@ def _edge_normals(sides: LeafletSides, loop: np.ndarray) -> np.ndarray:
     thickness times the tilt. The sheet normal estimate (`sheet.sheet_normals`) averages
     over a few thicknesses, so where the leaflet curves towards its edge it is tilted
     there (5 deg median on FE-resolution phantoms, putting their annulus 0.04 mm high;
-    1 deg from the sides). Where a side has no triangle near, the sheet normal is kept.
+    1 deg from the sides). Where a side has no triangle near, or the two sides' normals
+    differ by over 60 deg (`MAX_TILT_COS`), the sheet normal is kept.
     """
     from .sheet import ATRIAL, VENTRICULAR
 
@@ -88,7 +95,7 @@ def _edge_normals(sides: LeafletSides, loop: np.ndarray) -> np.ndarray:
     # each side alike: the nearer side's triangles must not outweigh the other's
     both = per_side[0] + per_side[1]
     ok = (np.linalg.norm(per_side[0], axis=1) > 0.5) & (np.linalg.norm(per_side[1], axis=1) > 0.5) & \
-        (np.einsum("ij,ij->i", both, fallback) > 0)
+        (np.einsum("ij,ij->i", per_side[0], per_side[1]) > MAX_TILT_COS) & (np.einsum("ij,ij->i", both, fallback) > 0)
     out = fallback.copy()
     out[ok] = both[ok] / np.linalg.norm(both[ok], axis=1, keepdims=True)
     return out

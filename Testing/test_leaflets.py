@@ -200,6 +200,18 @@ def test_open_phantom_apart_thickness_is_the_whole_valves(case, request, clean_m
     assert abs(apart["Mean thickness"] / whole["Mean thickness"] - 1) < 0.01
 
 
+def test_clean_open_phantom_apart_meets_at_its_commissures():
+    """The noise-free open phantom cut into its two leaflets: their annulus arcs meet at
+    the commissures (gap 2.2 mm, bound 4.6 mm), so no warning. The rim tips' normal comes
+    from the sides next to the rim only where those are parallel (`leaflet_rims.
+    MAX_TILT_COS`): at the cut ends they are not, and their mean had put the arcs' ends
+    6 mm apart."""
+    parts = {n: mg.make_phantom(leaflet=n).mesh for n in ("anterior", "posterior")}
+    model = mg.analyze(parts, mg.Settings(leaflet_model="chart"))
+    assert model.warnings == []
+    assert max(q["commissure_gap_mm"] for q in model.quality.values()) < 3.0
+
+
 def test_chart_model_saves_and_loads(open_apart, tmp_path):
     _, model = open_apart
     model.save(tmp_path / "r")
