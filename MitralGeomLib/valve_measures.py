@@ -142,7 +142,9 @@ def valve_measurements(model) -> dict:
         charts = {n: l for n, l in leaves.items() if isinstance(l, ChartLeaflet)}
         lines = {}
         coapt = {}
-        if len(charts) == len(leaves):
+        # (three or more leaflets: neither the pairs' coaptation nor the tenting height it
+        # gives the notch for is reported, see below; so it is not computed)
+        if len(charts) == len(leaves) == 2:
             p95 = max((q.get("reconstruction_p95_mm", 0.0) for q in model.quality.values()), default=0.0)
             # the surfaces on a grid fine along the columns, where the leaflets part
             dense = {n: contact_grid(l, float(np.median(t)), model.grid_shape(l)[1]) for n, l in leaves.items()}
@@ -189,8 +191,7 @@ def valve_measurements(model) -> dict:
         if len(leaves) > 2:
             tenting.pop("Tenting height", None)
         out.update(tenting)
-        if len(leaves) == 2:
-            out.update(coapt)
+        out.update(coapt)
 
     # --- scallops (a mitral valve: one whole valve, or anterior and posterior leaflets)
     split = scallop_split(model, surf)

@@ -495,11 +495,11 @@ RING_HEIGHT_MM = 0.025
 SIDES_HEIGHT_MM = 0.007
 
 
-def _ring_height_error(model, truth) -> float:
+def _ring_height_error(model, truth, tip_ring=None) -> float:
     """Mean height (mm, along the truth valve axis) of the model's annulus ring above the
-    truth's tip ring at its nearest points."""
+    truth's tip ring (``tip_ring``, else `tip_ring()`) at its nearest points."""
     ring, _ = model.annulus_ring()
-    tip = resample_closed(truth.tip_ring(), 7200)
+    tip = resample_closed(truth.tip_ring() if tip_ring is None else tip_ring, 7200)
     nearest = tip[cKDTree(tip).query(ring)[1]]
     return float(np.mean(truth.to_valve(ring)[:, 2] - truth.to_valve(nearest)[:, 2]))
 
@@ -517,8 +517,9 @@ def _check_tenting_and_billow(model, got, ph):
     tr = ph.truth
     truth = _truth_tenting(ph)
     surf = model.surfaces()
-    on_truth_ring = tenting_measurements(tr.tip_ring(), {n: surf[f"{n}/atrial"] for n in tr.names}, tr.frame)
-    dz = _ring_height_error(model, tr)
+    tip_ring = tr.tip_ring()
+    on_truth_ring = tenting_measurements(tip_ring, {n: surf[f"{n}/atrial"] for n in tr.names}, tr.frame)
+    dz = _ring_height_error(model, tr, tip_ring)
     assert abs(dz) < RING_HEIGHT_MM, dz
     area = got["Annulus area (2D)"]
     errors = {}
