@@ -34,7 +34,8 @@ evenly spaced along the base line the distance to the closest point of the margi
 Where a third leaflet meets a pair (the centre of a three-leaflet valve) the two part side
 by side, the gap growing faster across the columns than up them (`_across`); the columns
 there may enter the contact from the side, their base points far down the band: those
-points are no notch for the tenting height.
+points are no notch for the tenting height, and at the run's end towards the centre they
+are not on the base line either (`_off_the_side`; the margin keeps them).
 """
 
 from __future__ import annotations
@@ -451,17 +452,37 @@ def _contact_columns(leaf: dict, other, tolerance_mm: float):
     return found, area
 
 
-def _runs(found: list) -> list:
-    """The touching columns split where columns are missing: [(base (K, 3), margin (K, 3)), ...]."""
+def _column_runs(found: list) -> list:
+    """Indices into the touching columns ``found``, split where columns are missing."""
+    if not found:
+        return []
     js = np.array([f[0] for f in found])
-    cuts = np.flatnonzero(np.diff(js) != 1) + 1
-    out = []
-    for part in np.split(np.arange(len(found)), cuts):
-        out.append((np.array([found[i][1] for i in part]), np.array([found[i][2] for i in part])))
-    return out
+    return np.split(np.arange(len(found)), np.flatnonzero(np.diff(js) != 1) + 1)
 
 
-def coaptation_pair(first: dict, second: dict, tolerance_mm: float) -> dict | None:
+def _runs(found: list, item: int) -> list:
+    """Item ``item`` of the touching columns (1 base point, 2 margin point) as curves
+    (K, 3), split where columns are missing."""
+    return [np.array([found[i][item] for i in part]) for part in _column_runs(found)]
+
+
+def _off_the_side(found: list, cols: int) -> list:
+    """The touching columns less, at each run's end towards the valve's centre (the end
+    farther from the chart's commissural edges, columns 0 and ``cols`` - 1), those that
+    enter the contact from the side (`_across`). Where a third leaflet meets the pair the
+    contact ends on a side running down the band; columns crossing that side have their
+    tops on it, far down the band, not on the base line."""
+    keep = []
+    for part in _column_runs(found):
+        from_edge = [min(found[i][0], cols - 1 - found[i][0]) for i in (part[0], part[-1])]
+        idx = list(part[::-1]) if from_edge[0] > from_edge[1] else list(part)
+        while idx and found[idx[-1]][5]:
+            idx.pop()
+        keep.extend(found[i] for i in sorted(idx))
+    return keep
+
+
+def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool = False) -> dict | None:
     """Coaptation of two neighbouring leaflets modelled over charts, or None without contact.
 
     Parameters
@@ -473,15 +494,20 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float) -> dict | No
         (rows, columns).
     tolerance_mm : float
         Contact distance (`contact_tolerance`).
+    centre : bool
+        Whether a third leaflet meets the pair at one end of their contact (the centre of
+        a three-leaflet valve): the base line stops where the contact's side runs down
+        the band there (`_off_the_side`).
 
     Returns
     -------
-    dict with "area" (mm*mm, the mean over both leaflets), "base", "margin" (the first
-    leaflet's curves (K, 3), one point per touching column), "notch" (the base points
-    where the columns part over the crest, not side by side: `_across`; `_despiked`), "runs" (those
-    curves split where columns do not touch: [(base, margin), ...]), "heights" (mm, at points 0.1 mm
-    apart along the base line) and "gap" (mm, the median over the touching columns of
-    the gap the sides keep where they touch).
+    dict with "base_runs", "margin_runs" (the first leaflet's base and margin lines, [(K,
+    3), ...], split where columns do not touch; a point per touching column, the margin
+    carried on to the commissural edges), "base", "margin" (those joined), "area" (mm*mm,
+    the mean over both leaflets), "notch" (the base points where the columns part over the
+    crest, not side by side: `_across`; `_despiked`), "heights" (mm, at points 0.1 mm apart
+    along the base line) and "gap" (mm, the median over the touching columns of the gap
+    the sides keep where they touch).
     """
     from .closest import SurfaceLocator
 
@@ -503,17 +529,65 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float) -> dict | No
     from .leaflet_rims import smooth_arc
 
     half = 0.5 * float(np.median(first["surfaces"]["medial"].point_data["thickness"]))
-    runs = [(smooth_arc(b, half) if len(b) >= 5 else b, m) for b, m in _runs(found)]
+    over_crest = _off_the_side(found, first["grid"][1]) if centre else found
+    base_runs = [smooth_arc(b, half) if len(b) >= 5 else b for b in _runs(over_crest, 1)]
+    margin_runs = _runs(found, 2)
+    if not base_runs:
+        return None
+    # The chart stops a rim band inside the commissural edges: the margin line, along the
+    # free edge, runs on from the chart's first and last columns to the corner where the
+    # commissural edge meets it (`_on_to_edge`). (Not the base line: its last base points
+    # by a commissure lie 0.2-0.8 mm above the band's top on the phantoms, and a line
+    # carried on along them rises further.) Where a third leaflet meets the pair, a
+    # chart's corner may sit at the valve's centre, so there the margin is left as found.
+    cols = first["grid"][1]
+    edges = [_densify(e, 0.02) for e in first.get("edges", ()) if len(e) >= 2]
+    if edges and not centre:
+        near = max(2, cols // 40)  # the chart's edge columns, give or take a millimetre
+        for i, part in enumerate(_column_runs(found)):
+            m = margin_runs[i]
+            if found[part[-1]][0] >= cols - 1 - near:
+                m = _on_to_edge(m, edges, half)
+            if found[part[0]][0] <= near:
+                m = _on_to_edge(m[::-1], edges, half)[::-1]
+            margin_runs[i] = m
     # SlicerHeart's height: from each point of the base line (evenly spaced along it) to
     # the closest point of the margin line
-    margin = np.vstack([_densify(m, 0.05) for _, m in runs])
-    base_pts = np.vstack([_densify(b, 0.1) for b, _ in runs])
+    margin = np.vstack([_densify(m, 0.05) for m in margin_runs])
+    base_pts = np.vstack([_densify(b, 0.1) for b in base_runs])
     heights = cKDTree(margin).query(base_pts)[0]
-    return {"area": 0.5 * (area + two[1]), "base": np.array([f[1] for f in found]),
-            "margin": np.array([f[2] for f in found]),
-            "notch": _despiked(np.array([f[1] for f in found if not f[5]]).reshape(-1, 3)), "runs": runs,
+    return {"area": 0.5 * (area + two[1]), "base": np.vstack(base_runs), "margin": np.vstack(margin_runs),
+            "notch": _despiked(np.array([f[1] for f in over_crest if not f[5]]).reshape(-1, 3)),
+            "base_runs": base_runs, "margin_runs": margin_runs,
             "heights": heights,
             "gap": float(np.median([f[3] for f in found]))}
+
+
+def _on_to_edge(curve: np.ndarray, edges: list, half_mm: float, reach_mm: float = 3.0) -> np.ndarray:
+    """``curve`` carried on from its last point, straight on along its last millimetre, to
+    where it passes nearest a commissural edge (of ``edges``, the rim's tip, densely
+    sampled) within ``reach_mm``, less ``half_mm`` (half a thickness: the leaflet's side
+    ends that far inside the tip of its rounded edge); unchanged where it does not pass
+    nearer an edge than where it ends."""
+    if len(curve) < 2:
+        return curve
+    d = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(curve, axis=0), axis=1))]
+    k = min(int(np.searchsorted(d, d[-1] - 1.0)), len(curve) - 2)
+    u = curve[-1] - curve[k]
+    if np.linalg.norm(u) < 1e-9:
+        return curve
+    u = u / np.linalg.norm(u)
+    s = np.arange(0.0, reach_mm, 0.01)
+    ray = curve[-1] + s[:, None] * u
+    best = None
+    for edge in edges:
+        dist = cKDTree(edge).query(ray)[0]
+        i = int(np.argmin(dist))
+        if 0 < i < len(s) - 1 and (best is None or dist[i] < best[1]):
+            best = (s[i], dist[i])
+    if best is None or best[0] <= half_mm:
+        return curve
+    return np.vstack([curve, curve[-1] + (best[0] - half_mm) * u])
 
 
 def _despiked(points: np.ndarray, width: int = 9) -> np.ndarray:
@@ -536,21 +610,26 @@ def _densify(curve: np.ndarray, step: float) -> np.ndarray:
 
 
 def coaptation_measurements(surfaces: dict, grids: dict, pairs, tolerance_mm: float, lines: dict | None = None,
-                            cache: dict | None = None) -> dict:
+                            cache: dict | None = None, edges: dict | None = None) -> dict:
     """SlicerHeart's coaptation metrics for each leaflet pair (mm, mm*mm), see the module
     docstring; ``surfaces`` / ``grids`` per leaflet name as `coaptation_pair` takes them.
     ``lines``, when given, receives {(L1, L2): (base line, margin line, notch)} ((K, 3)
     mm; the notch: `coaptation_pair`'s).
     ``cache``: a dict kept between calls on the same surfaces (with other tolerances):
-    the leaflets' solids, locators and gaps are found once."""
+    the leaflets' solids, locators and gaps are found once.
+    ``edges``: per leaflet its commissural edges (`leaflets.ChartLeaflet.commissural_edges`),
+    which lines ending by them run on to (`_on_to_edge`)."""
     out = {}
     leaves = cache if cache is not None else {}
     for n1, n2 in pairs:
         if n1 not in surfaces or n2 not in surfaces:
             raise InputError(f"no leaflet {n1!r} or {n2!r}; leaflets: {sorted(surfaces)}.")
         for name in (n1, n2):
-            leaves.setdefault(name, {"surfaces": surfaces[name], "grid": grids[name]})
-        got = coaptation_pair(leaves[n1], leaves[n2], tolerance_mm)
+            leaves.setdefault(name, {"surfaces": surfaces[name], "grid": grids[name],
+                                     "edges": (edges or {}).get(name, ())})
+        # a third leaflet meets the pair where the first leaflet has another neighbour
+        centre = sum(n1 in p for p in pairs) > 1
+        got = coaptation_pair(leaves[n1], leaves[n2], tolerance_mm, centre)
         if got is None:
             continue
         if lines is not None:
@@ -558,8 +637,8 @@ def coaptation_measurements(surfaces: dict, grids: dict, pairs, tolerance_mm: fl
         pre = f"Coaptation {n1} - {n2}"
         out[f"{pre} area (3D)"] = got["area"]
         # the lines run along touching columns; where columns do not touch they break
-        out[f"{pre} base line length"] = sum(polyline_length(b, closed=False) for b, _ in got["runs"])
-        out[f"{pre} margin line length"] = sum(polyline_length(m, closed=False) for _, m in got["runs"])
+        out[f"{pre} base line length"] = sum(polyline_length(b, closed=False) for b in got["base_runs"])
+        out[f"{pre} margin line length"] = sum(polyline_length(m, closed=False) for m in got["margin_runs"])
         out[f"{pre} leaflet distance (median)"] = got["gap"]
         h = got["heights"]
         for stat in ("min", "mean", "max"):

@@ -442,12 +442,18 @@ def meet_at_commissures(leaflets: dict, reach_mm: float) -> None:
         leaf.commissures = np.stack([leaf.annulus_curve[0], leaf.annulus_curve[-1]])
 
 
-def commissural_corners(free: np.ndarray, window_mm: float = 1.5, min_turn_deg: float = 35.0,
+def commissural_corners(free: np.ndarray, window_mm: float = 1.5, min_turn_deg: float = 30.0,
                         reach: float = 0.35) -> tuple[int, int]:
     """Where a leaflet's rim, after the annulus, turns from its commissural edges onto the
     free edge proper: the sharpest turn within the first and last ``reach`` of the arc
     (indices into ``free``; 0 / len-1 when the rim turns less than ``min_turn_deg``,
-    i.e. there is no commissural edge to speak of)."""
+    i.e. there is no commissural edge to speak of).
+
+    The free edge may rise steeply towards a commissure high on the saddle, so the rim
+    turns there by less than at a low one: 34 deg over 2 mm on the three-leaflet
+    phantoms' high commissure, 38-58 deg at the others and on the 3-D TEE sample. Missed,
+    the chart's free edge runs on up the commissural edge, and the commissural edges
+    meeting end-on are taken for coaptation (a base line 39-86% long)."""
     d = arclength(free)
     total = d[-1]
     if total <= 4 * window_mm:

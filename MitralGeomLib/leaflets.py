@@ -107,6 +107,10 @@ class ChartLeaflet:
         construction wherever the chart is evaluated, also where it extrapolates
     axes : ValveAxes of the valve
     normal_sign : +1 / -1, makes d(medial)/ds x d(medial)/dt point to the atrium
+    commissural_edges : the rim from each commissure (t = 0, then t = 1) to the free edge
+        proper, (K, 3) input coordinates on the tip of the rounded edge; K = 1 where the
+        rim turns onto the free edge at the commissure itself. The chart stops a rim band
+        inside them.
     """
 
     name: str
@@ -124,6 +128,7 @@ class ChartLeaflet:
     landmarks: dict = field(default_factory=dict)
     quality: dict = field(default_factory=dict)
     report: dict = field(default_factory=dict)
+    commissural_edges: tuple = ()
 
     # ----------------------------------------------------------- evaluation
     def _fields(self, level):
@@ -222,6 +227,8 @@ class ChartLeaflet:
         out[f"{prefix}/annulus_curve"] = self.annulus_curve
         out[f"{prefix}/free_edge_curve"] = self.free_edge_curve
         out[f"{prefix}/commissures"] = self.commissures
+        for k, edge in enumerate(self.commissural_edges):
+            out[f"{prefix}/commissural_edge_{k}"] = edge
         return out
 
     @classmethod
@@ -231,7 +238,10 @@ class ChartLeaflet:
         return cls(name, {k: fields_[f"medial_{k}"] for k in MEDIAL}, fields_["log_thickness"], axes,
                    doc["normal_sign"], arrays[f"{prefix}/annulus_curve"], arrays[f"{prefix}/free_edge_curve"],
                    arrays[f"{prefix}/commissures"], measurements=doc.get("measurements", {}),
-                   quality=doc.get("quality", {}))
+                   quality=doc.get("quality", {}),
+                   # (models saved before they were kept have none)
+                   commissural_edges=tuple(arrays[f"{prefix}/commissural_edge_{k}"] for k in (0, 1)
+                                           if f"{prefix}/commissural_edge_{k}" in arrays))
 
 
 # ============================================================== valve level
@@ -530,7 +540,8 @@ def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings,
     sheet_fitter = ChartFitter(both_s, both_t, np.r_[weights, v_weights], K, L, spec, chart_gaps)
     medial = {k: sheet_fitter.fit(local[:, j]) for j, k in enumerate(MEDIAL)}
     leaf = ChartLeaflet(name, medial, None, axes, 1.0, annulus, free[corners[0]:corners[1] + 1],
-                        np.stack([annulus[0], annulus[-1]]))
+                        np.stack([annulus[0], annulus[-1]]),
+                        commissural_edges=(free[:corners[0] + 1], free[corners[1]:][::-1]))
     # orient the medial normal towards the atrial side
     m, n, _ = leaf.mid_sheet(s_, t_)
     if np.mean(np.einsum("ij,ij->i", p - m, n)) < 0:

@@ -642,6 +642,43 @@ class ClosedValveTruth:
         """Height of the band over which leaflet ``name`` touches a neighbour at chart t (mm)."""
         return self.leaflets[name].coaptation_height(t)
 
+    def contact_columns(self, name: str, neighbour: str, tolerance_mm: float, n_t: int = 2000) -> np.ndarray:
+        """The chart t (sorted, of ``n_t`` evenly spaced) at which leaflet ``name``'s band
+        lies within ``tolerance_mm`` of ``neighbour``'s atrial side, on the part of its
+        contact curve it shares with that neighbour; empty unless closure = 1.
+
+        With two leaflets that is the whole band. With three each band hangs from two arms
+        of the Y, rounded into its own sector at the centre, where neighbours part side by
+        side: the gap there grows with the cube of the distance from where the arm stops
+        being straight, so where the contact ends depends on the tolerance, as it does
+        for a contact found from surfaces. Measured along the neighbour's side normal from
+        its nearest sample (samples at most 0.1 mm apart over its band: off a plane so
+        flat by far less than 0.01 mm).
+        """
+        from scipy.spatial import cKDTree
+
+        leaf, other = self.leaflets[name], self.leaflets[neighbour]
+        if neighbour not in leaf.neighbours:
+            raise InputError(f"leaflets {name!r} and {neighbour!r} are not neighbours; pairs: {self.neighbours}.")
+        t = np.linspace(0.0, 1.0, n_t)
+        if leaf.closure < 1.0:
+            return t[:0]
+        if len(self.names) > 2:
+            _, end = leaf._geom.curve.rho(leaf._geom.xi(t))
+            t = t[np.asarray(leaf.neighbours)[end] == neighbour]
+        band = leaf.band_start(t)
+        v = np.linspace(0.0, 1.0, 24)[:, None]
+        S = band[None, :] + v * (1.0 - band[None, :])
+        P = leaf.atrial(S, np.broadcast_to(t, S.shape)).reshape(-1, 3)
+        t_o = np.linspace(0.0, 1.0, 1500)
+        band_o = other.band_start(t_o)
+        S_o = np.clip(band_o[None, :] + np.linspace(-0.1, 1.0, 90)[:, None] * (1.0 - band_o[None, :]), 0.0, 1.0)
+        T_o = np.broadcast_to(t_o, S_o.shape)
+        Q, N = other.atrial(S_o, T_o).reshape(-1, 3), other.normal(S_o, T_o).reshape(-1, 3)
+        _, i = cKDTree(Q).query(P)
+        gap = np.abs(np.einsum("ij,ij->i", P - Q[i], N[i])).reshape(S.shape)
+        return t[gap.min(axis=0) <= tolerance_mm]
+
 
 @dataclass
 class ClosedPhantom:

@@ -165,7 +165,8 @@ def valve_measurements(model) -> dict:
             found, cache = [], {}
             for tol in tolerances:
                 got_lines = {}
-                got = coaptation_measurements(sides, grids, _neighbours(charts), tol, got_lines, cache)
+                got = coaptation_measurements(sides, grids, _neighbours(charts), tol, got_lines, cache,
+                                              {n: l.commissural_edges for n, l in leaves.items()})
                 found.append((tol, got, got_lines))
             gaps = [v for k, v in found[-1][1].items() if k.endswith("leaflet distance (median)")]
             # (and when the model's own tolerance finds no contact at all)
@@ -181,13 +182,13 @@ def valve_measurements(model) -> dict:
         # Three leaflets: tenting and billow volumes and the billow height are reported
         # (within 1% / 0.005 mm on the three-leaflet phantom); the pairs' coaptation is
         # not, nor the tenting height, whose notch comes from the coaptation base lines.
-        # There the charts of the two leaflets meeting at the high (posterior) commissure
-        # run their free edge up to the annulus, so their commissural edges, meeting
-        # end-on, count as coaptation (septal-posterior base line 94% long, margin 40%,
-        # heights down to 0), and their base points lie up to 0.5 mm too deep near the
-        # centre; there too the slanting chart columns enter the contact from the side
-        # (maximum and 75th-90th percentile heights 0.3-0.4 mm low): no numbers rather
-        # than wrong ones.
+        # Where the three meet, the model rounds the corner the crest makes with the Y's
+        # centre, so the pairs' modelled contact ends 1-2 mm short of the construction's
+        # there, its side slanting down the band: through four three-leaflet phantoms the
+        # base lines come out 3-20% short, the largest heights (at that end) -1.0 to +0.5
+        # mm off, and on two the notch (the deepest base point) 0.04-0.39 mm too deep. No
+        # numbers rather than wrong ones; `coaptation_measurements` gives them to whoever
+        # asks.
         if len(leaves) > 2:
             tenting.pop("Tenting height", None)
         out.update(tenting)

@@ -116,10 +116,23 @@ def test_closed_valve_model_round_trip_and_measures(tmp_path):
     g = np.linspace(0, 1, 60)
     truth_min = min(float(ph.truth.leaflets[n].thickness(g[:, None], g[None]).min()) for n in model.leaflets)
     assert meas["Min thickness"] > 0.95 * truth_min, (meas["Min thickness"], truth_min)
+    # each leaflet keeps its commissural edges, on the rim's tip: half a thickness out from
+    # the construction's t = 0 / 1 edge of the mid-sheet
+    for name, leaf in model.leaflets.items():
+        tr = ph.truth.leaflets[name]
+        s = np.linspace(0, 1, 400)
+        truth_edges = [tr.mid_sheet(s, np.full_like(s, t)) for t in (0.0, 1.0)]
+        assert len(leaf.commissural_edges) == 2
+        for edge in leaf.commissural_edges:
+            d = min(np.median(cKDTree(e).query(edge)[0]) for e in truth_edges)
+            assert abs(d - 0.5 * tr.thickness(0.5, 0.0)) < 0.1, (name, d)
     model.save(tmp_path / "closed")
     again = mg.ValveModel.load(tmp_path / "closed")
     assert again.warnings == model.warnings and again.quality == model.quality
-    for k in RING:
+    for name, leaf in model.leaflets.items():
+        for edge, back in zip(leaf.commissural_edges, again.leaflets[name].commissural_edges, strict=True):
+            np.testing.assert_array_equal(edge, back)
+    for k in list(RING) + [k for k in meas if k.startswith("Coaptation")]:
         assert again.measurements()[k] == pytest.approx(meas[k])
     solid = again.closed_solid()
     assert solid.is_closed() and solid.signed_volume() > 0

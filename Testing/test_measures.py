@@ -263,16 +263,16 @@ def _even(curve, step):
     return np.stack([np.interp(u, d, curve[:, k]) for k in range(3)], 1)
 
 
-def _band_truth(leaf, n=2000):
+def _band_truth(leaf, n=2000, t=None):
     """The coaptation band on the truth atrial side: base line (band top), margin line
     (free edge), SlicerHeart heights (from points evenly spaced along the base line to the
-    closest point of the margin line), area."""
-    t = np.linspace(0, 1, n)
-    base, margin = leaf.atrial(leaf.band_start(t), t), leaf.atrial(np.ones(n), t)
+    closest point of the margin line), area; over chart t (one run, sorted), else all of it."""
+    t = np.linspace(0, 1, n) if t is None else np.asarray(t, float)
+    base, margin = leaf.atrial(leaf.band_start(t), t), leaf.atrial(np.ones(len(t)), t)
     length = lambda c: np.linalg.norm(np.diff(c, axis=0), axis=1).sum()  # noqa: E731
     heights = cKDTree(_even(margin, 0.01)).query(_even(base, 0.02))[0]
     S, T, _, Ps, Pt = _chart_sample(leaf, "atrial")
-    band = S >= leaf.band_start(T[0])[None, :]
+    band = (S >= leaf.band_start(T[0])[None, :]) & (T >= t[0]) & (T <= t[-1])
     area = np.where(band, np.linalg.norm(np.cross(Ps, Pt), axis=-1), 0.0).mean()
     return {"base line length": length(base), "margin line length": length(margin), "heights": heights,
             "area (3D)": area}
@@ -552,8 +552,10 @@ def test_closed_family_analysed_coaptation_and_tenting(shape):
     The lowest heights lie in the last millimetre at each commissure, where the chart
     stops a rim band short of the commissural edge and the sides keep gaps of 0.1-0.2 mm
     (the model's error there): min, 10th and 25th percentiles within 0.5 mm (measured
-    within 0.25 mm), the lines' lengths within 6% (measured: short by 2.1-5.6%, the base
-    line's ends a little inside the truth's at the commissures)."""
+    within 0.25 mm). The margin line within 3% (measured +1.8 / -1.6 / +1.3%: it runs on
+    from the chart to the commissural edges; it was 2-5% short), the base line within 6%
+    (measured short by 2.9-5.6%: its last points by each commissure lie 0.2-0.8 mm above
+    the band's top, so it is not carried on)."""
     ph = make_closed_phantom(FAMILY[shape], n_s=60, n_t=120, n_cap=8)
     model = mg.analyze(ph.leaflets, FINE_CHART)
     got = model.measurements()
@@ -570,8 +572,8 @@ def test_closed_family_analysed_coaptation_and_tenting(shape):
           {k: (round(got[f"{pre} {k}"], 2), round(band[k], 2)) for k in ("base line length", "margin line length")})
     for key, (v, tol) in want.items():
         assert abs(got[key] - v) <= max(tol, 0.01 * abs(v)), (key, got[key], v)
-    for key in ("base line length", "margin line length"):
-        assert abs(got[f"{pre} {key}"] / band[key] - 1) < 0.06, (key, got[f"{pre} {key}"], band[key])
+    for key, bound in (("base line length", 0.06), ("margin line length", 0.03)):
+        assert abs(got[f"{pre} {key}"] / band[key] - 1) < bound, (key, got[f"{pre} {key}"], band[key])
     _check_tenting_and_billow(model, got, ph)
     # contact within the model's own error: the sides it finds touching are that close
     p95 = max(q["reconstruction_p95_mm"] for q in model.quality.values())
@@ -611,6 +613,33 @@ def test_three_leaflet_phantom_analysed_tenting():
     # not yet right for three leaflets: left out rather than reported wrong (the tenting
     # height's notch comes from the coaptation base lines)
     assert not [k for k in got if k.startswith("Coaptation") or k == "Tenting height"]
+    # ... but measured all the same, each pair against the construction's contact at the
+    # same tolerance (`ClosedValveTruth.contact_columns`). Measured: base lines -9.4 / -8.5
+    # / -15.3%, margins +0.2 / -4.0 / -4.7%, mean heights within 0.26 mm; the largest
+    # heights 0.6-1.0 mm low, where the three meet (see `valve_measures`). Before, the
+    # septal - posterior base line climbed the commissural edges meeting end-on at the high
+    # commissure to the annulus (its chart's free edge ran on up them): 59% long, its
+    # margin 24%; and the anterior - septal base line dived down the side of the contact at
+    # the centre: 6% long here, 31% at a finer chart.
+    from MitralGeomLib.coaptation import contact_grid, contact_tolerance
+
+    per = model.surfaces()
+    thick = float(np.median(np.concatenate([per[f"{n}/medial"].point_data["thickness"] for n in names])))
+    dense = {n: contact_grid(leaf, thick, model.grid_shape(leaf)[1]) for n, leaf in model.leaflets.items()}
+    tol = contact_tolerance(thick, max(q["reconstruction_p95_mm"] for q in model.quality.values()))
+    pairs = [("anterior", "septal"), ("anterior", "posterior"), ("septal", "posterior")]
+    coapt = coaptation_measurements({n: d[0] for n, d in dense.items()}, {n: d[1] for n, d in dense.items()},
+                                    pairs, tol, edges={n: leaf.commissural_edges for n, leaf in model.leaflets.items()})
+    for a, b in pairs:
+        pre = f"Coaptation {a} - {b}"
+        want = _band_truth(tr.leaflets[a], t=tr.contact_columns(a, b, tol))
+        print(pre, {k: (round(coapt[f"{pre} {k}"], 2), round(want[k], 2)) for k in ("base line length",
+                                                                                    "margin line length")},
+              {s: (round(coapt[f"{pre} height ({s})"], 2), round(float(getattr(np, s)(want["heights"])), 2))
+               for s in ("mean", "max")})
+        for key, bound in (("base line length", 0.2), ("margin line length", 0.1)):
+            assert abs(coapt[f"{pre} {key}"] / want[key] - 1) < bound, (key, coapt[f"{pre} {key}"], want[key])
+        assert abs(coapt[f"{pre} height (mean)"] - want["heights"].mean()) < 0.3
 
 
 @pytest.mark.parametrize("shape", ["default", "flat_saddle"])

@@ -197,6 +197,45 @@ def test_commissures_of_neighbours_meet(coarse, name):
         assert polyline_length(edge, closed=False) > 3.0
 
 
+def test_contact_columns_follow_the_neighbours_own_surface(fine):
+    """Where a leaflet's band lies within a tolerance of its neighbour, from the
+    construction, checked against the neighbour's mesh (VTK's distance to it): two
+    leaflets touch over the whole band; with three each pair over the arm it shares,
+    from its commissure to where the arms round off at the Y's centre, further the larger
+    the tolerance; an open valve nowhere."""
+    tr = fine["default"].truth
+    assert len(tr.contact_columns("anterior", "posterior", 0.3)) == 2000
+    with pytest.raises(InputError, match="not neighbours"):
+        tr.contact_columns("anterior", "anterior", 0.3)
+    assert len(make_closed_phantom(FAMILY["partly_open"], **COARSE).truth.contact_columns(
+        "anterior", "posterior", 0.3)) == 0
+    ph = fine["three_leaflet"]
+    tr = ph.truth
+    tol = 0.3
+    for a, b in tr.neighbours:
+        for first, second in ((a, b), (b, a)):
+            leaf = tr.leaflets[first]
+            t = tr.contact_columns(first, second, tol)
+            step = 1.0 / 1999
+            assert len(t) > 500 and np.all(np.diff(t) < 1.5 * step), (first, second)  # one run
+            # from the commissure the arm runs from (t = 0 or 1) towards the centre
+            from_start = t[0] == 0.0
+            assert from_start or t[-1] == 1.0
+            inner = t[-1] if from_start else t[0]
+            beyond = inner + (0.01 if from_start else -0.01)  # a little towards the centre
+
+            def gap(tt, leaf=leaf, other=ph.leaflets[second]):
+                sb = leaf.band_start(tt)[0]
+                band = leaf.atrial(sb + np.linspace(0, 1, 12) * (1 - sb), np.full(12, tt))
+                return np.abs(signed_distance(other, band)).min()
+
+            # the mesh's facets lie within 0.01 mm of the construction
+            assert gap(inner) <= tol + 0.01 and gap(beyond) > tol - 0.01, (first, second)
+            assert gap(t[len(t) // 2]) < 0.01
+            wider = tr.contact_columns(first, second, 2 * tol)
+            assert len(wider) > len(t) and set(t) <= set(wider)
+
+
 def test_three_leaflets_meet_in_a_y(coarse):
     ph = coarse["three_leaflet"]
     assert ph.truth.names == ("anterior", "septal", "posterior")
