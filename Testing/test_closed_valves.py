@@ -77,6 +77,17 @@ def test_closed_family_meshes(family):
     ring_curve, frame = model.annulus_ring()
     assert frame[:, 2] @ ph.truth.frame[:, 2] > 0.995
     assert frame[:, 1] @ ph.truth.frame[:, 1] > 0.99
+    # every leaflet's two commissural corners found: its commissural edges run on the
+    # rim's tip, half a thickness out from the construction's t = 0 / 1 edge of the
+    # mid-sheet (measured -0.12 to +0.04 mm off that)
+    s = np.linspace(0, 1, 400)
+    for name, leaf in model.leaflets.items():
+        tr = ph.truth.leaflets[name]
+        truth_edges = [tr.mid_sheet(s, np.full_like(s, t)) for t in (0.0, 1.0)]
+        assert len(leaf.commissural_edges) == 2, name
+        for edge in leaf.commissural_edges:
+            d = min(np.median(cKDTree(e).query(edge)[0]) for e in truth_edges)
+            assert len(edge) > 5 and abs(d - 0.5 * tr.thickness(0.5, 0.0)) < 0.2, (name, len(edge), d)
 
 
 @pytest.mark.parametrize("family", ["default", "three_leaflet"])

@@ -623,6 +623,9 @@ def test_three_leaflet_phantom_analysed_tenting():
     # the centre: 6% long here, 31% at a finer chart.
     from MitralGeomLib.coaptation import contact_grid, contact_tolerance
 
+    # (the rim turns by 34 deg at the high commissure: found as a corner since 30 deg
+    # counts, `leaflet_rims.commissural_corners`)
+    assert all(len(e) > 5 for leaf in model.leaflets.values() for e in leaf.commissural_edges)
     per = model.surfaces()
     thick = float(np.median(np.concatenate([per[f"{n}/medial"].point_data["thickness"] for n in names])))
     dense = {n: contact_grid(leaf, thick, model.grid_shape(leaf)[1]) for n, leaf in model.leaflets.items()}
