@@ -44,6 +44,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import InputError
+from .leaflet_rims import arclength, smooth_arc
 from .measures import best_fit_plane, minimal_surface, polyline_length, resample_closed, triangle_areas
 
 #: Coaptation height percentiles, SlicerHeart's.
@@ -526,12 +527,11 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
     # hundredths of a millimetre in the gap move it by tenths where the leaflets part at
     # a grazing angle); the base line itself is smooth at the column spacing: smoothed over
     # half a thickness, its jitter does not add to its length.
-    from .leaflet_rims import smooth_arc
-
     half = 0.5 * float(np.median(first["surfaces"]["medial"].point_data["thickness"]))
     over_crest = _off_the_side(found, first["grid"][1]) if centre else found
     base_runs = [smooth_arc(b, half) if len(b) >= 5 else b for b in _runs(over_crest, 1)]
-    margin_runs = _runs(found, 2)
+    parts = _column_runs(found)
+    margin_runs = [np.array([found[i][2] for i in part]) for part in parts]
     if not base_runs:
         return None
     # The chart stops a rim band inside the commissural edges: the margin line, along the
@@ -541,10 +541,12 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
     # carried on along them rises further.) Where a third leaflet meets the pair, a
     # chart's corner may sit at the valve's centre, so there the margin is left as found.
     cols = first["grid"][1]
-    edges = [_densify(e, 0.02) for e in first.get("edges", ()) if len(e) >= 2]
+    if "edge_trees" not in first:  # kept with the leaflet's solid, for every pair and tolerance
+        first["edge_trees"] = [cKDTree(_densify(e, 0.02)) for e in first.get("edges", ()) if len(e) >= 2]
+    edges = first["edge_trees"]
     if edges and not centre:
         near = max(2, cols // 40)  # the chart's edge columns, give or take a millimetre
-        for i, part in enumerate(_column_runs(found)):
+        for i, part in enumerate(parts):
             m = margin_runs[i]
             if found[part[-1]][0] >= cols - 1 - near:
                 m = _on_to_edge(m, edges, half)
@@ -565,13 +567,13 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
 
 def _on_to_edge(curve: np.ndarray, edges: list, half_mm: float, reach_mm: float = 3.0) -> np.ndarray:
     """``curve`` carried on from its last point, straight on along its last millimetre, to
-    where it passes nearest a commissural edge (of ``edges``, the rim's tip, densely
-    sampled) within ``reach_mm``, less ``half_mm`` (half a thickness: the leaflet's side
-    ends that far inside the tip of its rounded edge); unchanged where it does not pass
-    nearer an edge than where it ends."""
+    where it passes nearest a commissural edge (of ``edges``: KD-trees of the rim's tip,
+    densely sampled) within ``reach_mm``, less ``half_mm`` (half a thickness: the leaflet's
+    side ends that far inside the tip of its rounded edge); unchanged where it does not
+    pass nearer an edge than where it ends."""
     if len(curve) < 2:
         return curve
-    d = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(curve, axis=0), axis=1))]
+    d = arclength(curve)
     k = min(int(np.searchsorted(d, d[-1] - 1.0)), len(curve) - 2)
     u = curve[-1] - curve[k]
     if np.linalg.norm(u) < 1e-9:
@@ -581,7 +583,7 @@ def _on_to_edge(curve: np.ndarray, edges: list, half_mm: float, reach_mm: float 
     ray = curve[-1] + s[:, None] * u
     best = None
     for edge in edges:
-        dist = cKDTree(edge).query(ray)[0]
+        dist = edge.query(ray)[0]
         i = int(np.argmin(dist))
         if 0 < i < len(s) - 1 and (best is None or dist[i] < best[1]):
             best = (s[i], dist[i])
@@ -602,7 +604,7 @@ def _despiked(points: np.ndarray, width: int = 9) -> np.ndarray:
 
 
 def _densify(curve: np.ndarray, step: float) -> np.ndarray:
-    d = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(curve, axis=0), axis=1))]
+    d = arclength(curve)
     if d[-1] <= 0:
         return curve
     s = np.linspace(0, d[-1], max(2, int(np.ceil(d[-1] / step)) + 1))

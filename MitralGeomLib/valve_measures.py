@@ -56,7 +56,7 @@ def _column_lengths(mesh, rows: int, cols: int) -> np.ndarray:
 
 def valve_measurements(model) -> dict:
     """Metric -> value (mm, mm*mm, mm*mm*mm, deg, %), units from `measures.unit_of`."""
-    from .coaptation import coaptation_measurements, contact_grid, contact_tolerance, tenting_measurements
+    from .coaptation import tenting_measurements
     from .leaflets import ChartLeaflet
     from .model import superquadric_leaflet_length
     from .papillary import papillary_measurements
@@ -145,36 +145,7 @@ def valve_measurements(model) -> dict:
         # (three or more leaflets: neither the pairs' coaptation nor the tenting height it
         # gives the notch for is reported, see below; so it is not computed)
         if len(charts) == len(leaves) == 2:
-            p95 = max((q.get("reconstruction_p95_mm", 0.0) for q in model.quality.values()), default=0.0)
-            # the surfaces on a grid fine along the columns, where the leaflets part
-            dense = {n: contact_grid(l, float(np.median(t)), model.grid_shape(l)[1]) for n, l in leaves.items()}
-            sides = {n: d[0] for n, d in dense.items()}
-            grids = {n: d[1] for n, d in dense.items()}
-            # Contact within the model's own error (`contact_tolerance`). Where the leaflets
-            # come within one leaflet thickness of each other their sides may keep a gap the
-            # model resolves but the image did not resolve as an opening (a segmentation
-            # leaves one between touching leaflets, the leaflet as imaged being that thick):
-            # when over that closure the sides keep a median gap above half the model's
-            # tolerance (contact within the tolerance would keep less), they are taken to
-            # touch within one thickness. The table says which tolerance was used, and per
-            # pair the median gap the sides keep where they touch.
-            thick = float(np.median(t))
-            tolerances = [contact_tolerance(thick, p95)]
-            if thick > tolerances[0]:
-                tolerances.append(thick)
-            found, cache = [], {}
-            for tol in tolerances:
-                got_lines = {}
-                got = coaptation_measurements(sides, grids, _neighbours(charts), tol, got_lines, cache,
-                                              {n: l.commissural_edges for n, l in leaves.items()})
-                found.append((tol, got, got_lines))
-            gaps = [v for k, v in found[-1][1].items() if k.endswith("leaflet distance (median)")]
-            # (and when the model's own tolerance finds no contact at all)
-            pick = len(found) - 1 if len(found) > 1 and gaps and (np.median(gaps) > 0.5 * tolerances[0]
-                                                                   or not found[0][1]) else 0
-            tol, coapt, lines = found[pick]
-            if coapt:
-                coapt["Coaptation contact tolerance"] = tol
+            coapt, lines = leaflet_coaptation(model, float(np.median(t)))
         # the notch where the leaflets meet: the coaptation base lines where the leaflets
         # part over the crest (not where two part side by side where a third meets them)
         notch = np.vstack([n for _, _, n in lines.values()]) if lines else None
@@ -279,6 +250,47 @@ def scallop_split(model, surfaces: dict | None = None) -> tuple | None:
     if found[1] is None:
         return (THIRDS, THIRDS), "angle"
     return ((found[0] if found[0] is not None else found[1]), found[1]), "indentations"
+
+
+def leaflet_coaptation(model, thickness_mm: float) -> tuple[dict, dict]:
+    """The coaptation of each pair of neighbouring chart leaflets of ``model`` (its median
+    thickness ``thickness_mm``): the table's rows (`coaptation.coaptation_measurements`,
+    with "Coaptation contact tolerance") and {(L1, L2): (base line, margin line, notch)}.
+
+    Contact within the model's own error (`coaptation.contact_tolerance`). Where the
+    leaflets come within one leaflet thickness of each other their sides may keep a gap the
+    model resolves but the image did not resolve as an opening (a segmentation leaves one
+    between touching leaflets, the leaflet as imaged being that thick): when over that
+    closure the sides keep a median gap above half the model's tolerance (contact within
+    the tolerance would keep less), they are taken to touch within one thickness. The
+    table says which tolerance was used, and per pair the median gap the sides keep where
+    they touch.
+    """
+    from .coaptation import coaptation_measurements, contact_grid, contact_tolerance
+
+    charts = model.leaflets
+    p95 = max((q.get("reconstruction_p95_mm", 0.0) for q in model.quality.values()), default=0.0)
+    # the surfaces on a grid fine along the columns, where the leaflets part
+    dense = {n: contact_grid(l, thickness_mm, model.grid_shape(l)[1]) for n, l in charts.items()}
+    sides = {n: d[0] for n, d in dense.items()}
+    grids = {n: d[1] for n, d in dense.items()}
+    edges = {n: l.commissural_edges for n, l in charts.items()}
+    tolerances = [contact_tolerance(thickness_mm, p95)]
+    if thickness_mm > tolerances[0]:
+        tolerances.append(thickness_mm)
+    found, cache = [], {}
+    for tol in tolerances:
+        got_lines = {}
+        got = coaptation_measurements(sides, grids, _neighbours(charts), tol, got_lines, cache, edges)
+        found.append((tol, got, got_lines))
+    gaps = [v for k, v in found[-1][1].items() if k.endswith("leaflet distance (median)")]
+    # (and when the model's own tolerance finds no contact at all)
+    pick = len(found) - 1 if len(found) > 1 and gaps and (np.median(gaps) > 0.5 * tolerances[0]
+                                                           or not found[0][1]) else 0
+    tol, coapt, lines = found[pick]
+    if coapt:
+        coapt["Coaptation contact tolerance"] = tol
+    return coapt, lines
 
 
 def _neighbours(charts: dict) -> list:

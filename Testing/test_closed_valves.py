@@ -27,6 +27,21 @@ def _truth_lookup(leaf_truth, n: int = 200):
     return cKDTree(leaf_truth.mid_sheet(S.ravel(), T.ravel())), S.ravel(), T.ravel()
 
 
+def _commissural_edge_offsets(model, truth) -> dict:
+    """Per leaflet, per commissural edge of the model: its number of points and its median
+    distance (mm) from the nearer of the construction's t = 0 / 1 mid-sheet edges less half
+    a thickness (the edge runs on the rim's tip, that far out)."""
+    s = np.linspace(0, 1, 400)
+    out = {}
+    for name, leaf in model.leaflets.items():
+        tr = truth.leaflets[name]
+        trees = [cKDTree(tr.mid_sheet(s, np.full_like(s, t))) for t in (0.0, 1.0)]
+        half = 0.5 * float(tr.thickness(0.5, 0.0))
+        out[name] = [(len(edge), min(float(np.median(t.query(edge)[0])) for t in trees) - half)
+                     for edge in leaf.commissural_edges]
+    return out
+
+
 def _truth_ring_measurements(truth):
     from MitralGeomLib.measures import ring_measurements
 
@@ -80,14 +95,10 @@ def test_closed_family_meshes(family):
     # every leaflet's two commissural corners found: its commissural edges run on the
     # rim's tip, half a thickness out from the construction's t = 0 / 1 edge of the
     # mid-sheet (measured -0.12 to +0.04 mm off that)
-    s = np.linspace(0, 1, 400)
-    for name, leaf in model.leaflets.items():
-        tr = ph.truth.leaflets[name]
-        truth_edges = [tr.mid_sheet(s, np.full_like(s, t)) for t in (0.0, 1.0)]
-        assert len(leaf.commissural_edges) == 2, name
-        for edge in leaf.commissural_edges:
-            d = min(np.median(cKDTree(e).query(edge)[0]) for e in truth_edges)
-            assert len(edge) > 5 and abs(d - 0.5 * tr.thickness(0.5, 0.0)) < 0.2, (name, len(edge), d)
+    for name, edges in _commissural_edge_offsets(model, ph.truth).items():
+        assert len(edges) == 2, name
+        for points, off in edges:
+            assert points > 5 and abs(off) < 0.2, (name, points, off)
 
 
 @pytest.mark.parametrize("family", ["default", "three_leaflet"])
@@ -129,14 +140,10 @@ def test_closed_valve_model_round_trip_and_measures(tmp_path):
     assert meas["Min thickness"] > 0.95 * truth_min, (meas["Min thickness"], truth_min)
     # each leaflet keeps its commissural edges, on the rim's tip: half a thickness out from
     # the construction's t = 0 / 1 edge of the mid-sheet
-    for name, leaf in model.leaflets.items():
-        tr = ph.truth.leaflets[name]
-        s = np.linspace(0, 1, 400)
-        truth_edges = [tr.mid_sheet(s, np.full_like(s, t)) for t in (0.0, 1.0)]
-        assert len(leaf.commissural_edges) == 2
-        for edge in leaf.commissural_edges:
-            d = min(np.median(cKDTree(e).query(edge)[0]) for e in truth_edges)
-            assert abs(d - 0.5 * tr.thickness(0.5, 0.0)) < 0.1, (name, d)
+    for name, edges in _commissural_edge_offsets(model, ph.truth).items():
+        assert len(edges) == 2
+        for _, off in edges:
+            assert abs(off) < 0.1, (name, off)
     model.save(tmp_path / "closed")
     again = mg.ValveModel.load(tmp_path / "closed")
     assert again.warnings == model.warnings and again.quality == model.quality

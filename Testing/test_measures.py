@@ -621,19 +621,15 @@ def test_three_leaflet_phantom_analysed_tenting():
     # commissure to the annulus (its chart's free edge ran on up them): 59% long, its
     # margin 24%; and the anterior - septal base line dived down the side of the contact at
     # the centre: 6% long here, 31% at a finer chart.
-    from MitralGeomLib.coaptation import contact_grid, contact_tolerance
+    from MitralGeomLib.valve_measures import leaflet_coaptation
 
     # (the rim turns by 34 deg at the high commissure: found as a corner since 30 deg
     # counts, `leaflet_rims.commissural_corners`)
     assert all(len(e) > 5 for leaf in model.leaflets.values() for e in leaf.commissural_edges)
-    per = model.surfaces()
-    thick = float(np.median(np.concatenate([per[f"{n}/medial"].point_data["thickness"] for n in names])))
-    dense = {n: contact_grid(leaf, thick, model.grid_shape(leaf)[1]) for n, leaf in model.leaflets.items()}
-    tol = contact_tolerance(thick, max(q["reconstruction_p95_mm"] for q in model.quality.values()))
-    pairs = [("anterior", "septal"), ("anterior", "posterior"), ("septal", "posterior")]
-    coapt = coaptation_measurements({n: d[0] for n, d in dense.items()}, {n: d[1] for n, d in dense.items()},
-                                    pairs, tol, edges={n: leaf.commissural_edges for n, leaf in model.leaflets.items()})
-    for a, b in pairs:
+    # what the table would say were it given (`valve_measurements` stops at two leaflets)
+    coapt, _ = leaflet_coaptation(model, float(np.median(model.surfaces()["medial"].point_data["thickness"])))
+    tol = coapt["Coaptation contact tolerance"]
+    for a, b in [("anterior", "septal"), ("anterior", "posterior"), ("septal", "posterior")]:
         pre = f"Coaptation {a} - {b}"
         want = _band_truth(tr.leaflets[a], t=tr.contact_columns(a, b, tol))
         print(pre, {k: (round(coapt[f"{pre} {k}"], 2), round(want[k], 2)) for k in ("base line length",
