@@ -26,6 +26,11 @@ point is the contact's end; where that reaches the chart's last row (the chart s
 rim band short of the free edge, where the model's sides are extrapolated straight to the
 rim) the contact runs on to the free edge, whose modelled rim is the tip of the rounded
 edge, and the margin is half a thickness above that tip, where the rounding starts.
+A chart model stops a rim band short of the commissural edges and is least sure over the
+thickness before that, so where the contact runs to the chart's first or last columns the
+two lines, less those last few unsure points, run on straight to the commissure (the
+corner where the free edge meets the commissural edge: `_to_commissures`); a break in the
+contact shorter than a thickness does not split the lines.
 "Coaptation <L1> - <L2> area (3D)" (the mean of the contact areas on both leaflets),
 "... base line length", "... margin line length" (over neighbouring touching columns),
 "... leaflet distance (median)" (the gap the sides keep where they touch), "... height
@@ -370,8 +375,9 @@ def _contact_columns(leaf: dict, other, tolerance_mm: float):
     where the column parts from the neighbour (`_parting`); the margin the contact's end
     towards the free edge, where that is the rim (the tip of the rounded edge) half a
     thickness above it, where the rounding starts. Per column also its direction at the
-    base (towards the free edge) and whether, half a thickness above the base, the gap
-    grows faster across the column than up it (`_across`: parting side by side).
+    base (towards the free edge), whether, half a thickness above the base, the gap
+    grows faster across the column than up it (`_across`: parting side by side), and
+    whether its contact reaches the free edge's rim.
     """
     rows, cols = leaf["grid"]
     solid = leaf["solid"]
@@ -437,7 +443,7 @@ def _contact_columns(leaf: dict, other, tolerance_mm: float):
         u = u / max(np.linalg.norm(u), 1e-12)
         # half a thickness above the base, on the crest the columns part over
         kq = int(np.clip(np.searchsorted(ell, start - 0.5 * float(thick[k, j])), 1, rows - 2))
-        found.append((j, b, p, float(np.median(plain[k0:k1 + 1, j])), u, _across(pts, plain, kq, j, u)))
+        found.append((j, b, p, float(np.median(plain[k0:k1 + 1, j])), u, _across(pts, plain, kq, j, u), at_rim))
         # the column from base to margin, at fixed fractions of its length
         u = start + np.linspace(0.0, 1.0, 17) * (stop - start)
         strips.append((j, np.stack([np.interp(u, ell, col[:, q]) for q in range(3)], 1)))
@@ -453,34 +459,83 @@ def _contact_columns(leaf: dict, other, tolerance_mm: float):
     return found, area
 
 
-def _column_runs(found: list) -> list:
-    """Indices into the touching columns ``found``, split where columns are missing."""
+def _column_runs(found: list, join_mm: float = 0.0) -> list:
+    """Indices into the touching columns ``found``, split where columns are missing, unless
+    the base points either side of the break lie within ``join_mm`` (a thickness: leaflets
+    cannot part and meet again within it, so such a break is the model's error)."""
     if not found:
         return []
     js = np.array([f[0] for f in found])
-    return np.split(np.arange(len(found)), np.flatnonzero(np.diff(js) != 1) + 1)
+    breaks = np.diff(js) != 1
+    if join_mm > 0 and breaks.any():
+        b = np.array([f[1] for f in found])
+        breaks &= np.linalg.norm(np.diff(b, axis=0), axis=1) > join_mm
+    return np.split(np.arange(len(found)), np.flatnonzero(breaks) + 1)
 
 
-def _runs(found: list, item: int) -> list:
-    """Item ``item`` of the touching columns (1 base point, 2 margin point) as curves
-    (K, 3), split where columns are missing."""
-    return [np.array([found[i][item] for i in part]) for part in _column_runs(found)]
-
-
-def _off_the_side(found: list, cols: int) -> list:
-    """The touching columns less, at each run's end towards the valve's centre (the end
+def _off_the_side(run: list, cols: int) -> list:
+    """The touching columns of one run less, at its end towards the valve's centre (the end
     farther from the chart's commissural edges, columns 0 and ``cols`` - 1), those that
     enter the contact from the side (`_across`). Where a third leaflet meets the pair the
     contact ends on a side running down the band; columns crossing that side have their
     tops on it, far down the band, not on the base line."""
-    keep = []
-    for part in _column_runs(found):
-        from_edge = [min(found[i][0], cols - 1 - found[i][0]) for i in (part[0], part[-1])]
-        idx = list(part[::-1]) if from_edge[0] > from_edge[1] else list(part)
-        while idx and found[idx[-1]][5]:
-            idx.pop()
-        keep.extend(found[i] for i in sorted(idx))
-    return keep
+    from_edge = [min(run[i][0], cols - 1 - run[i][0]) for i in (0, -1)]
+    kept = list(run[::-1]) if from_edge[0] > from_edge[1] else list(run)
+    while kept and kept[-1][5]:
+        kept.pop()
+    return sorted(kept, key=lambda f: f[0])
+
+
+def _straight_on(curve: np.ndarray, corner: np.ndarray, drop_mm: float, over_mm: float) -> np.ndarray:
+    """``curve`` less its last ``drop_mm``, carried on straight (its direction over the
+    ``over_mm`` before) to the plane through ``corner`` across that direction; unchanged
+    where too little is left or it already reaches that plane."""
+    d = arclength(curve)
+    kept = curve[d <= d[-1] - drop_mm] if drop_mm > 0 else curve
+    if len(kept) < 2:
+        return curve
+    dk = d[:len(kept)]
+    u = kept[-1] - kept[min(int(np.searchsorted(dk, dk[-1] - over_mm)), len(kept) - 2)]
+    if np.linalg.norm(u) < 1e-9:
+        return curve
+    u = u / np.linalg.norm(u)
+    reach = float((corner - kept[-1]) @ u)
+    if reach <= 0:
+        return curve
+    return np.vstack([kept, kept[-1] + reach * u])
+
+
+def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, corners: np.ndarray, cols: int,
+                    thickness_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """A run's base and margin lines carried on to the commissures where the run reaches
+    the chart's first or last columns (give or take a millimetre).
+
+    The chart stops a rim band (about a thickness) short of each commissural edge, and
+    over the thickness before that the modelled sides of both leaflets bend towards the
+    commissure's rounded edge, so the last columns' partings rise and their contacts may
+    stop short of the rim. So the base line's last two thicknesses are dropped, and the
+    margin's last columns whose contact does not reach the rim; each line then runs on
+    straight (its direction over the four thicknesses before, the margin's over two: it
+    follows the rim) to the plane, across that direction, through the corner where the
+    free edge meets the commissural edge (``corners``: the chart's first and last rim
+    points).
+    """
+    near = max(2, cols // 40)
+    if len(run) < 6:
+        return base, margin
+    for last in (True, False):
+        j = run[-1][0] if last else run[0][0]
+        if not (j >= cols - 1 - near if last else j <= near):
+            continue
+        cs = run if last else run[::-1]
+        b, m = (base, margin) if last else (base[::-1], margin[::-1])
+        short = 0
+        while len(cs) - short > 3 and not cs[-1 - short][6]:
+            short += 1
+        m = _straight_on(m[:len(m) - short], corners[1 if last else 0], 0.0, 2.0 * thickness_mm)
+        b = _straight_on(b, corners[1 if last else 0], 2.0 * thickness_mm, 4.0 * thickness_mm)
+        base, margin = (b, m) if last else (b[::-1], m[::-1])
+    return base, margin
 
 
 def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool = False) -> dict | None:
@@ -503,9 +558,9 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
     Returns
     -------
     dict with "base_runs", "margin_runs" (the first leaflet's base and margin lines, [(K,
-    3), ...], split where columns do not touch; a point per touching column, the margin
-    carried on to the commissural edges), "base", "margin" (those joined), "area" (mm*mm,
-    the mean over both leaflets), "notch" (the base points where the columns part over the
+    3), ...], split where columns do not touch: a point per touching column, carried on to
+    the commissures on a chart model's surfaces, `_to_commissures`), "base", "margin"
+    (those joined), "area" (mm*mm, the mean over both leaflets), "notch" (the base points where the columns part over the
     crest, not side by side: `_across`; `_despiked`), "heights" (mm, at points 0.1 mm apart
     along the base line) and "gap" (mm, the median over the touching columns of the gap
     the sides keep where they touch).
@@ -527,32 +582,30 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
     # hundredths of a millimetre in the gap move it by tenths where the leaflets part at
     # a grazing angle); the base line itself is smooth at the column spacing: smoothed over
     # half a thickness, its jitter does not add to its length.
-    half = 0.5 * float(np.median(first["surfaces"]["medial"].point_data["thickness"]))
-    over_crest = _off_the_side(found, first["grid"][1]) if centre else found
-    base_runs = [smooth_arc(b, half) if len(b) >= 5 else b for b in _runs(over_crest, 1)]
-    parts = _column_runs(found)
-    margin_runs = [np.array([found[i][2] for i in part]) for part in parts]
+    thick = float(np.median(first["surfaces"]["medial"].point_data["thickness"]))
+    half = 0.5 * thick
+    rows, cols = first["grid"]
+    medial = first["surfaces"]["medial"]
+    rim = np.asarray(medial.point_data.get("rim", np.zeros(rows * cols))).reshape(rows, cols)
+    # a chart model's surfaces, their free edge's rim the last row: its first and last
+    # points are the corners where the commissural edges meet it
+    corners = medial.points.reshape(rows, cols, 3)[-1, [0, -1]] if rim[-1].all() else None
+    base_runs, margin_runs, over_crest = [], [], []
+    for part in _column_runs(found, thick):
+        run = [found[i] for i in part]
+        over = _off_the_side(run, cols) if centre else run
+        over_crest.extend(over)
+        if not over:
+            continue
+        base = np.array([f[1] for f in over])
+        base = smooth_arc(base, half) if len(base) >= 5 else base
+        margin = np.array([f[2] for f in run])
+        if corners is not None:
+            base, margin = _to_commissures(run, base, margin, corners, cols, thick)
+        base_runs.append(base)
+        margin_runs.append(margin)
     if not base_runs:
         return None
-    # The chart stops a rim band inside the commissural edges: the margin line, along the
-    # free edge, runs on from the chart's first and last columns to the corner where the
-    # commissural edge meets it (`_on_to_edge`). (Not the base line: its last base points
-    # by a commissure lie 0.2-0.8 mm above the band's top on the phantoms, and a line
-    # carried on along them rises further.) Where a third leaflet meets the pair, a
-    # chart's corner may sit at the valve's centre, so there the margin is left as found.
-    cols = first["grid"][1]
-    if "edge_trees" not in first:  # kept with the leaflet's solid, for every pair and tolerance
-        first["edge_trees"] = [cKDTree(_densify(e, 0.02)) for e in first.get("edges", ()) if len(e) >= 2]
-    edges = first["edge_trees"]
-    if edges and not centre:
-        near = max(2, cols // 40)  # the chart's edge columns, give or take a millimetre
-        for i, part in enumerate(parts):
-            m = margin_runs[i]
-            if found[part[-1]][0] >= cols - 1 - near:
-                m = _on_to_edge(m, edges, half)
-            if found[part[0]][0] <= near:
-                m = _on_to_edge(m[::-1], edges, half)[::-1]
-            margin_runs[i] = m
     # SlicerHeart's height: from each point of the base line (evenly spaced along it) to
     # the closest point of the margin line
     margin = np.vstack([_densify(m, 0.05) for m in margin_runs])
@@ -563,33 +616,6 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
             "base_runs": base_runs, "margin_runs": margin_runs,
             "heights": heights,
             "gap": float(np.median([f[3] for f in found]))}
-
-
-def _on_to_edge(curve: np.ndarray, edges: list, half_mm: float, reach_mm: float = 3.0) -> np.ndarray:
-    """``curve`` carried on from its last point, straight on along its last millimetre, to
-    where it passes nearest a commissural edge (of ``edges``: KD-trees of the rim's tip,
-    densely sampled) within ``reach_mm``, less ``half_mm`` (half a thickness: the leaflet's
-    side ends that far inside the tip of its rounded edge); unchanged where it does not
-    pass nearer an edge than where it ends."""
-    if len(curve) < 2:
-        return curve
-    d = arclength(curve)
-    k = min(int(np.searchsorted(d, d[-1] - 1.0)), len(curve) - 2)
-    u = curve[-1] - curve[k]
-    if np.linalg.norm(u) < 1e-9:
-        return curve
-    u = u / np.linalg.norm(u)
-    s = np.arange(0.0, reach_mm, 0.01)
-    ray = curve[-1] + s[:, None] * u
-    best = None
-    for edge in edges:
-        dist = edge.query(ray)[0]
-        i = int(np.argmin(dist))
-        if 0 < i < len(s) - 1 and (best is None or dist[i] < best[1]):
-            best = (s[i], dist[i])
-    if best is None or best[0] <= half_mm:
-        return curve
-    return np.vstack([curve, curve[-1] + (best[0] - half_mm) * u])
 
 
 def _despiked(points: np.ndarray, width: int = 9) -> np.ndarray:
@@ -612,23 +638,20 @@ def _densify(curve: np.ndarray, step: float) -> np.ndarray:
 
 
 def coaptation_measurements(surfaces: dict, grids: dict, pairs, tolerance_mm: float, lines: dict | None = None,
-                            cache: dict | None = None, edges: dict | None = None) -> dict:
+                            cache: dict | None = None) -> dict:
     """SlicerHeart's coaptation metrics for each leaflet pair (mm, mm*mm), see the module
     docstring; ``surfaces`` / ``grids`` per leaflet name as `coaptation_pair` takes them.
     ``lines``, when given, receives {(L1, L2): (base line, margin line, notch)} ((K, 3)
     mm; the notch: `coaptation_pair`'s).
     ``cache``: a dict kept between calls on the same surfaces (with other tolerances):
-    the leaflets' solids, locators and gaps are found once.
-    ``edges``: per leaflet its commissural edges (`leaflets.ChartLeaflet.commissural_edges`),
-    which lines ending by them run on to (`_on_to_edge`)."""
+    the leaflets' solids, locators and gaps are found once."""
     out = {}
     leaves = cache if cache is not None else {}
     for n1, n2 in pairs:
         if n1 not in surfaces or n2 not in surfaces:
             raise InputError(f"no leaflet {n1!r} or {n2!r}; leaflets: {sorted(surfaces)}.")
         for name in (n1, n2):
-            leaves.setdefault(name, {"surfaces": surfaces[name], "grid": grids[name],
-                                     "edges": (edges or {}).get(name, ())})
+            leaves.setdefault(name, {"surfaces": surfaces[name], "grid": grids[name]})
         # a third leaflet meets the pair where the first leaflet has another neighbour
         centre = sum(n1 in p for p in pairs) > 1
         got = coaptation_pair(leaves[n1], leaves[n2], tolerance_mm, centre)

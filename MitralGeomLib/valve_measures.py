@@ -274,14 +274,13 @@ def leaflet_coaptation(model, thickness_mm: float) -> tuple[dict, dict]:
     dense = {n: contact_grid(l, thickness_mm, model.grid_shape(l)[1]) for n, l in charts.items()}
     sides = {n: d[0] for n, d in dense.items()}
     grids = {n: d[1] for n, d in dense.items()}
-    edges = {n: l.commissural_edges for n, l in charts.items()}
     tolerances = [contact_tolerance(thickness_mm, p95)]
     if thickness_mm > tolerances[0]:
         tolerances.append(thickness_mm)
     found, cache = [], {}
     for tol in tolerances:
         got_lines = {}
-        got = coaptation_measurements(sides, grids, _neighbours(charts), tol, got_lines, cache, edges)
+        got = coaptation_measurements(sides, grids, _neighbours(charts), tol, got_lines, cache)
         found.append((tol, got, got_lines))
     gaps = [v for k, v in found[-1][1].items() if k.endswith("leaflet distance (median)")]
     # (and when the model's own tolerance finds no contact at all)

@@ -457,8 +457,9 @@ def test_closed_phantom_analysed(closed_valve):
     band = _band_truth(tr.leaflets["anterior"])
     pre = "Coaptation anterior - posterior"
     # at the default chart resolution and this coarse input (rows 1 mm apart) the crest the
-    # leaflets part over is smeared: measured within 3.5% / 5% (see the fine test below)
-    rows[f"{pre} base line length"] = (band["base line length"], 0.06)
+    # leaflets part over is smeared: measured base line -0.7%, mean height -0.2%, the
+    # largest -5% (see the fine test below)
+    rows[f"{pre} base line length"] = (band["base line length"], 0.02)
     rows[f"{pre} height (mean)"] = (float(np.mean(band["heights"])), 0.06)
     rows[f"{pre} height (max)"] = (float(np.max(band["heights"])), 0.08)
     print("\nclosed phantom (model / truth):", {k: (round(got[k], 3), round(v, 3)) for k, (v, _) in rows.items()})
@@ -547,15 +548,16 @@ def test_closed_family_analysed_coaptation_and_tenting(shape):
     """Closed phantoms analysed leaflet by leaflet: coaptation found from where the
     modelled sides touch, and tenting, against the construction's own band and notch.
 
-    Heights (mean, max, 50th-90th percentiles) and the tenting height within 1% or 0.15 mm
-    (measured: within 0.14 mm; the margin follows the traced rim tip, 0.05-0.1 mm high).
-    The lowest heights lie in the last millimetre at each commissure, where the chart
-    stops a rim band short of the commissural edge and the sides keep gaps of 0.1-0.2 mm
-    (the model's error there): min, 10th and 25th percentiles within 0.5 mm (measured
-    within 0.25 mm). The margin line within 3% (measured +1.8 / -1.6 / +1.3%: it runs on
-    from the chart to the commissural edges; it was 2-5% short), the base line within 6%
-    (measured short by 2.9-5.6%: its last points by each commissure lie 0.2-0.8 mm above
-    the band's top, so it is not carried on)."""
+    Base and margin lines and the coaptation area within 1% (measured -0.85 to +0.32%;
+    the area -0.8 to +0.8%; before the lines were carried on to the commissures,
+    `coaptation._to_commissures`, the base line was 3-6% short).
+    Heights (mean, max, 25th-90th percentiles) and the tenting height within 1% or
+    0.12 mm (measured within 0.105 mm; the margin follows the traced rim tip, 0.05-0.1 mm
+    high). The lowest heights lie in the last two millimetres at each commissure, where
+    the chart stops a rim band short of the commissural edge and the lines are carried
+    on straight: min and 10th percentile within 0.25 mm (measured within 0.17 mm; the
+    band there narrows by 0.15 mm, which a straight line does not follow).
+    """
     ph = make_closed_phantom(FAMILY[shape], n_s=60, n_t=120, n_cap=8)
     model = mg.analyze(ph.leaflets, FINE_CHART)
     got = model.measurements()
@@ -563,17 +565,16 @@ def test_closed_family_analysed_coaptation_and_tenting(shape):
     pre = "Coaptation anterior - posterior"
     band = _band_truth(tr.leaflets["anterior"])
     h = band["heights"]
-    want = {f"{pre} height (mean)": (h.mean(), 0.15), f"{pre} height (max)": (h.max(), 0.15),
-            "Tenting height": (_truth_tenting(ph)["Tenting height"], 0.15),
-            **{f"{pre} height ({pc}th percentile)": (np.percentile(h, pc), 0.15) for pc in (50, 75, 90)},
-            **{f"{pre} height ({pc}th percentile)": (np.percentile(h, pc), 0.5) for pc in (10, 25)},
-            f"{pre} height (min)": (h.min(), 0.5)}
+    want = {f"{pre} height (mean)": (h.mean(), 0.12), f"{pre} height (max)": (h.max(), 0.12),
+            "Tenting height": (_truth_tenting(ph)["Tenting height"], 0.12),
+            **{f"{pre} height ({pc}th percentile)": (np.percentile(h, pc), 0.12) for pc in (25, 50, 75, 90)},
+            f"{pre} height (10th percentile)": (np.percentile(h, 10), 0.25), f"{pre} height (min)": (h.min(), 0.25)}
     print(f"\n{shape} (model / truth):", {k.replace(pre, ""): (round(got[k], 3), round(v, 3)) for k, (v, _) in want.items()},
           {k: (round(got[f"{pre} {k}"], 2), round(band[k], 2)) for k in ("base line length", "margin line length")})
     for key, (v, tol) in want.items():
         assert abs(got[key] - v) <= max(tol, 0.01 * abs(v)), (key, got[key], v)
-    for key, bound in (("base line length", 0.06), ("margin line length", 0.03)):
-        assert abs(got[f"{pre} {key}"] / band[key] - 1) < bound, (key, got[f"{pre} {key}"], band[key])
+    for key in ("base line length", "margin line length", "area (3D)"):
+        assert abs(got[f"{pre} {key}"] / band[key] - 1) < 0.01, (key, got[f"{pre} {key}"], band[key])
     _check_tenting_and_billow(model, got, ph)
     # contact within the model's own error: the sides it finds touching are that close
     p95 = max(q["reconstruction_p95_mm"] for q in model.quality.values())
@@ -614,8 +615,8 @@ def test_three_leaflet_phantom_analysed_tenting():
     # height's notch comes from the coaptation base lines)
     assert not [k for k in got if k.startswith("Coaptation") or k == "Tenting height"]
     # ... but measured all the same, each pair against the construction's contact at the
-    # same tolerance (`ClosedValveTruth.contact_columns`). Measured: base lines -9.4 / -8.5
-    # / -15.3%, margins +0.2 / -4.0 / -4.7%, mean heights within 0.26 mm; the largest
+    # same tolerance (`ClosedValveTruth.contact_columns`). Measured: base lines -8.0 / -9.1
+    # / -15.3%, margins +0.6 / -1.9 / -4.8%, mean heights within 0.28 mm; the largest
     # heights 0.6-1.0 mm low, where the three meet (see `valve_measures`). Before, the
     # septal - posterior base line climbed the commissural edges meeting end-on at the high
     # commissure to the annulus (its chart's free edge ran on up them): 59% long, its
@@ -662,9 +663,11 @@ def test_label_map_route_tenting_and_billow_heights(shape):
                                             for k in ("Tenting height", "Billow height")})
     for key, bound in (("Tenting height", 0.75), ("Billow height", 0.25)):
         assert abs(got[key] - truth[key]) < bound, (key, got[key], truth[key])
-    # the coaptation, same limits: mean height within half a voxel (measured +0.15 / +0.01
-    # mm), the base line's length within 12% (+9.5 / -1.2%; each column's base is found on
-    # its own, and the line is smoothed over half a thickness: it was +23%)
+    # the coaptation, same limits: mean height within half a voxel (measured +0.22 / -0.00
+    # mm: carried on straight to the commissures, the base line keeps the rise it has by
+    # them on these surfaces), the base line's length within 12% (+8.8 / +2.2%; each
+    # column's base is found on its own, and the line is smoothed over half a thickness:
+    # it was +23%)
     pre = "Coaptation anterior - posterior"
     band = _band_truth(ph.truth.leaflets["anterior"])
     assert abs(got[f"{pre} height (mean)"] - band["heights"].mean()) < 0.25
