@@ -27,12 +27,14 @@ rim band short of the free edge, where the model's sides are extrapolated straig
 rim) the contact runs on to the free edge, whose modelled rim is the tip of the rounded
 edge, and the margin is half a thickness above that tip, where the rounding starts.
 A chart model stops a rim band short of the commissural edges and is least sure over the
-thickness before that, so where the contact runs to the chart's first or last columns the
-two lines, less those last few unsure points, run on straight to the commissure (the
-corner where the free edge meets the commissural edge: `_to_commissures`); a break in the
-contact shorter than a thickness does not split the lines.
+two thicknesses before that, so where the contact runs to the chart's first or last
+columns the two lines, less those unsure points, run on straight to the plane through the
+commissure (the corner where the free edge meets the commissural edge) across them
+(`_to_commissures`; "... base line extrapolated length" says how much of the base line
+that is); a break in the contact whose base points lie within a thickness of each other
+does not split the lines.
 "Coaptation <L1> - <L2> area (3D)" (the mean of the contact areas on both leaflets),
-"... base line length", "... margin line length" (over neighbouring touching columns),
+"... base line length", "... margin line length" (along the touching columns),
 "... leaflet distance (median)" (the gap the sides keep where they touch), "... height
 (min|mean|max)" and its 10th-90th percentiles, the height being SlicerHeart's: from points
 evenly spaced along the base line the distance to the closest point of the margin line.
@@ -400,9 +402,8 @@ def _contact_columns(leaf: dict, other, tolerance_mm: float):
     pts = m.points.reshape(rows, cols, 3)
     gap = gap.reshape(rows, cols).copy()
     plain = plain.reshape(rows, cols)
-    rim = np.asarray(m.point_data.get("rim", np.zeros(n))).reshape(rows, cols)
     # the free edge's rim row meets the neighbour end-on or side-on: any way it faces
-    has_rim = bool(rim[-1].all())
+    has_rim = _free_edge_rim(leaf["surfaces"], leaf["grid"]) is not None
     if has_rim:
         gap[-1] = plain[-1]
     found, strips = [], []
@@ -486,56 +487,76 @@ def _off_the_side(run: list, cols: int) -> list:
     return sorted(kept, key=lambda f: f[0])
 
 
-def _straight_on(curve: np.ndarray, corner: np.ndarray, drop_mm: float, over_mm: float) -> np.ndarray:
+def _straight_on(curve: np.ndarray, corner: np.ndarray, drop_mm: float, over_mm: float) -> tuple[np.ndarray, float]:
     """``curve`` less its last ``drop_mm``, carried on straight (its direction over the
-    ``over_mm`` before) to the plane through ``corner`` across that direction; unchanged
-    where too little is left or it already reaches that plane."""
+    ``over_mm`` before) to the plane through ``corner`` across that direction, and the
+    length carried on (mm); unchanged (and 0) where too little is left or it already
+    reaches that plane."""
     d = arclength(curve)
     kept = curve[d <= d[-1] - drop_mm] if drop_mm > 0 else curve
     if len(kept) < 2:
-        return curve
+        return curve, 0.0
     dk = d[:len(kept)]
     u = kept[-1] - kept[min(int(np.searchsorted(dk, dk[-1] - over_mm)), len(kept) - 2)]
     if np.linalg.norm(u) < 1e-9:
-        return curve
+        return curve, 0.0
     u = u / np.linalg.norm(u)
     reach = float((corner - kept[-1]) @ u)
     if reach <= 0:
-        return curve
-    return np.vstack([kept, kept[-1] + reach * u])
+        return curve, 0.0
+    return np.vstack([kept, kept[-1] + reach * u]), reach
 
 
-def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, corners: np.ndarray, cols: int,
-                    thickness_mm: float) -> tuple[np.ndarray, np.ndarray]:
-    """A run's base and margin lines carried on to the commissures where the run reaches
-    the chart's first or last columns (give or take a millimetre).
+def _free_edge_rim(surfaces: dict, grid: tuple[int, int]) -> np.ndarray | None:
+    """On a chart model's surfaces, whose last row is the free edge's rim (point data
+    ``rim``), that row ((columns, 3) mm; its ends are the corners where the commissural
+    edges meet the free edge); else None (surfaces that end at the sides' own edges)."""
+    rows, cols = grid
+    medial = surfaces["medial"]
+    rim = np.asarray(medial.point_data.get("rim", np.zeros(rows * cols))).reshape(rows, cols)
+    return medial.points.reshape(rows, cols, 3)[-1] if rim[-1].all() else None
+
+
+def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, rim: np.ndarray,
+                    thickness_mm: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """A run's base and margin lines carried on to the commissures where the run ends
+    within a thickness (along the free edge's rim ``rim``, `_free_edge_rim`) of the
+    chart's first or last column; and the length of base line carried on (mm).
 
     The chart stops a rim band (about a thickness) short of each commissural edge, and
-    over the thickness before that the modelled sides of both leaflets bend towards the
-    commissure's rounded edge, so the last columns' partings rise and their contacts may
+    over the two thicknesses before that the modelled sides of both leaflets bend towards
+    the commissure's rounded edge: the last columns' partings rise and their contacts may
     stop short of the rim. So the base line's last two thicknesses are dropped, and the
-    margin's last columns whose contact does not reach the rim; each line then runs on
-    straight (its direction over the four thicknesses before, the margin's over two: it
-    follows the rim) to the plane, across that direction, through the corner where the
-    free edge meets the commissural edge (``corners``: the chart's first and last rim
-    points).
+    margin's columns within two thicknesses of the end whose contact does not reach the
+    rim (unless none of the run's does); each line then runs on straight (the base line
+    in its direction over the four thicknesses before, the margin, which follows the rim,
+    over two) to the plane through the corner where the free edge meets the commissural
+    edge (the rim's end), across that direction. A base line shorter than those six
+    thicknesses is left as found. (Where a third leaflet meets the pair, at a
+    three-leaflet valve's centre, the contact ends mid-chart: not carried on there.)
     """
-    near = max(2, cols // 40)
-    if len(run) < 6:
-        return base, margin
+    carried = 0.0
+    if len(base) < 2 or arclength(base)[-1] < 6.0 * thickness_mm:
+        return base, margin, carried
+    along_rim = arclength(rim)
     for last in (True, False):
-        j = run[-1][0] if last else run[0][0]
-        if not (j >= cols - 1 - near if last else j <= near):
-            continue
         cs = run if last else run[::-1]
+        to_edge = along_rim[-1] - along_rim[cs[-1][0]] if last else along_rim[cs[-1][0]]
+        if to_edge > thickness_mm:
+            continue
+        corner = rim[-1] if last else rim[0]
         b, m = (base, margin) if last else (base[::-1], margin[::-1])
+        # (m may carry a point added at the other end, at its start: its last points are cs's)
         short = 0
-        while len(cs) - short > 3 and not cs[-1 - short][6]:
-            short += 1
-        m = _straight_on(m[:len(m) - short], corners[1 if last else 0], 0.0, 2.0 * thickness_mm)
-        b = _straight_on(b, corners[1 if last else 0], 2.0 * thickness_mm, 4.0 * thickness_mm)
+        if any(f[6] for f in run):
+            back = arclength(m[::-1][:len(cs)])
+            while short < len(cs) - 1 and not cs[-1 - short][6] and back[short] <= 2.0 * thickness_mm:
+                short += 1
+        m, _ = _straight_on(m[:len(m) - short], corner, 0.0, 2.0 * thickness_mm)
+        b, added = _straight_on(b, corner, 2.0 * thickness_mm, 4.0 * thickness_mm)
+        carried += added
         base, margin = (b, m) if last else (b[::-1], m[::-1])
-    return base, margin
+    return base, margin, carried
 
 
 def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool = False) -> dict | None:
@@ -558,12 +579,14 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
     Returns
     -------
     dict with "base_runs", "margin_runs" (the first leaflet's base and margin lines, [(K,
-    3), ...], split where columns do not touch: a point per touching column, carried on to
-    the commissures on a chart model's surfaces, `_to_commissures`), "base", "margin"
-    (those joined), "area" (mm*mm, the mean over both leaflets), "notch" (the base points where the columns part over the
-    crest, not side by side: `_across`; `_despiked`), "heights" (mm, at points 0.1 mm apart
-    along the base line) and "gap" (mm, the median over the touching columns of the gap
-    the sides keep where they touch).
+    3), ...], split where columns do not touch and their base points lie more than a
+    thickness apart; through the touching columns' base (smoothed) and margin points,
+    carried on to the commissures on a chart model's surfaces, `_to_commissures`), "base",
+    "margin" (those joined), "carried" (mm, the length of base line carried on), "area"
+    (mm*mm, the mean over both leaflets), "notch" (the base points where the columns part
+    over the crest, not side by side: `_across`; `_despiked`), "heights" (mm, at points
+    0.1 mm apart along the base line) and "gap" (mm, the median over the touching columns
+    of the gap the sides keep where they touch).
     """
     from .closest import SurfaceLocator
 
@@ -584,25 +607,20 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
     # half a thickness, its jitter does not add to its length.
     thick = float(np.median(first["surfaces"]["medial"].point_data["thickness"]))
     half = 0.5 * thick
-    rows, cols = first["grid"]
-    medial = first["surfaces"]["medial"]
-    rim = np.asarray(medial.point_data.get("rim", np.zeros(rows * cols))).reshape(rows, cols)
-    # a chart model's surfaces, their free edge's rim the last row: its first and last
-    # points are the corners where the commissural edges meet it
-    corners = medial.points.reshape(rows, cols, 3)[-1, [0, -1]] if rim[-1].all() else None
-    base_runs, margin_runs, over_crest = [], [], []
+    rim = _free_edge_rim(first["surfaces"], first["grid"])
+    base_runs, margin_runs, over_crest, carried = [], [], [], 0.0
     for part in _column_runs(found, thick):
         run = [found[i] for i in part]
-        over = _off_the_side(run, cols) if centre else run
+        over = _off_the_side(run, first["grid"][1]) if centre else run
         over_crest.extend(over)
-        if not over:
-            continue
-        base = np.array([f[1] for f in over])
-        base = smooth_arc(base, half) if len(base) >= 5 else base
         margin = np.array([f[2] for f in run])
-        if corners is not None:
-            base, margin = _to_commissures(run, base, margin, corners, cols, thick)
-        base_runs.append(base)
+        if over:
+            base = np.array([f[1] for f in over])
+            base = smooth_arc(base, half) if len(base) >= 5 else base
+            if rim is not None:
+                base, margin, added = _to_commissures(run, base, margin, rim, thick)
+                carried += added
+            base_runs.append(base)
         margin_runs.append(margin)
     if not base_runs:
         return None
@@ -613,7 +631,7 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
     heights = cKDTree(margin).query(base_pts)[0]
     return {"area": 0.5 * (area + two[1]), "base": np.vstack(base_runs), "margin": np.vstack(margin_runs),
             "notch": _despiked(np.array([f[1] for f in over_crest if not f[5]]).reshape(-1, 3)),
-            "base_runs": base_runs, "margin_runs": margin_runs,
+            "base_runs": base_runs, "margin_runs": margin_runs, "carried": carried,
             "heights": heights,
             "gap": float(np.median([f[3] for f in found]))}
 
@@ -661,9 +679,10 @@ def coaptation_measurements(surfaces: dict, grids: dict, pairs, tolerance_mm: fl
             lines[(n1, n2)] = (got["base"], got["margin"], got["notch"])
         pre = f"Coaptation {n1} - {n2}"
         out[f"{pre} area (3D)"] = got["area"]
-        # the lines run along touching columns; where columns do not touch they break
+        # the lines run along touching columns; where the contact breaks off, so do they
         out[f"{pre} base line length"] = sum(polyline_length(b, closed=False) for b in got["base_runs"])
         out[f"{pre} margin line length"] = sum(polyline_length(m, closed=False) for m in got["margin_runs"])
+        out[f"{pre} base line extrapolated length"] = got["carried"]
         out[f"{pre} leaflet distance (median)"] = got["gap"]
         h = got["heights"]
         for stat in ("min", "mean", "max"):

@@ -318,6 +318,62 @@ def test_tenting_and_billow_against_the_flat_phantom():
             assert abs(got[key] / v - 1) < 0.015, (key, got[key], v)
 
 
+def _columns(js, base_z, margin_z, at_rim, step=0.25):
+    """Touching columns as `coaptation._contact_columns` lists them (column, base point,
+    margin point, gap, direction, across, at_rim): column j at x = j * step mm, in the x-z
+    plane."""
+    return [(int(j), np.array([j * step, 0.0, bz]), np.array([j * step, 0.0, mz]), 0.0,
+             np.array([0.0, 0.0, -1.0]), False, bool(r))
+            for j, bz, mz, r in zip(js, base_z, margin_z, at_rim, strict=True)]
+
+
+def test_coaptation_lines_carried_on_to_the_commissures():
+    """Lines ending by a chart's edge run on straight, less their unsure ends, to the plane
+    through the corner; lines ending away from it are left as found; a contact stopping
+    short of the rim keeps its margin; breaks join only where the bases stay within a
+    thickness."""
+    from MitralGeomLib.coaptation import _column_runs, _straight_on, _to_commissures
+
+    # a straight line whose last millimetre rises: dropped, the rest carried on to x = 12
+    x = np.linspace(0.0, 10.0, 101)
+    line = np.stack([x, 0 * x, np.where(x > 9.0, 0.5 * (x - 9.0), 0.0)], 1)
+    got, added = _straight_on(line, np.array([12.0, 3.0, -1.0]), 1.5, 3.0)
+    # (1.5 mm dropped along its 10.12 mm leaves it to x = 8.62: the last sample kept at 8.6)
+    assert np.allclose(got[-1], [12.0, 0.0, 0.0]) and added == pytest.approx(3.4, abs=1e-9)
+    assert np.abs(got[:, 2]).max() < 1e-12  # the risen end is gone
+    same, none = _straight_on(line, np.array([5.0, 0.0, 0.0]), 0.0, 3.0)  # already past the plane
+    assert same is line and none == 0.0
+
+    # a chart 30 mm wide (121 columns, the rim at z = -3), leaflets 1 mm thick; the contact
+    # over columns 2-118 (0.5 mm from each corner), its partings rising over the last 1.5 mm
+    thick, js = 1.0, np.arange(2, 119)
+    rim = np.stack([np.linspace(0.0, 30.0, 121), np.zeros(121), np.full(121, -3.0)], 1)
+    x = 0.25 * js
+    rise = np.clip(1.5 - np.minimum(x - 0.5, 29.5 - x), 0.0, None)
+    short_by_the_end = np.ones(len(js), bool)
+    short_by_the_end[-12:] = False  # the last 3 mm stop short of the rim
+    for at_rim, trimmed in ((np.ones(len(js), bool), 0), (np.zeros(len(js), bool), 0), (short_by_the_end, 9)):
+        run = _columns(js, rise, np.full(len(js), -2.0), at_rim)
+        base, margin = np.array([f[1] for f in run]), np.array([f[2] for f in run])
+        b, m, carried = _to_commissures(run, base, margin, rim, thick)
+        for got_line, z in ((b, 0.0), (m, -2.0)):
+            assert got_line[0, 0] == pytest.approx(0.0) and got_line[-1, 0] == pytest.approx(30.0)
+            assert np.allclose(got_line[:, 2], z)  # the risen partings are gone, and only they
+        # two thicknesses of line dropped (the risen 1.5 mm are 2.1 mm of it): on from x = 2 and 28
+        assert carried == pytest.approx(4.0, abs=1e-9)
+        # the margin keeps its columns but those within two thicknesses of an end short of the rim
+        assert len(m) == len(margin) - trimmed + 2
+    # a run ending 3 mm (three thicknesses) from the chart's first column: left as found there
+    run = _columns(js[12:], np.zeros(len(js) - 12), np.full(len(js) - 12, -2.0), np.ones(len(js) - 12))
+    base, margin = np.array([f[1] for f in run]), np.array([f[2] for f in run])
+    b, m, _ = _to_commissures(run, base, margin, rim, thick)
+    assert np.allclose(b[0], base[0]) and np.allclose(m[0], margin[0]) and b[-1, 0] == pytest.approx(30.0)
+    # a missing column (bases 0.5 mm apart) joins; five missing (1.5 mm) split
+    found = [f for f in _columns(js, 0 * js, 0 * js - 2.0, np.ones(len(js))) if f[0] not in (40, 80, 81, 82, 83, 84)]
+    runs = _column_runs(found, thick)
+    assert [(found[r[0]][0], found[r[-1]][0]) for r in runs] == [(2, 79), (85, 118)]
+
+
 def test_coaptation_against_the_band_of_the_construction():
     """The leaflets' truth sides: coaptation from where they touch against the band the
     construction hangs from the contact curve (top edge = base line, free edge = margin)."""
@@ -575,6 +631,12 @@ def test_closed_family_analysed_coaptation_and_tenting(shape):
         assert abs(got[key] - v) <= max(tol, 0.01 * abs(v)), (key, got[key], v)
     for key in ("base line length", "margin line length", "area (3D)"):
         assert abs(got[f"{pre} {key}"] / band[key] - 1) < 0.01, (key, got[f"{pre} {key}"], band[key])
+    # carried on at both commissures, each from two thicknesses in (the leaflets are about
+    # 1 mm thick) past the contact's last 0.25-0.75 mm short of the chart's edge: measured
+    # 4.8-5.4 mm
+    carried = got[f"{pre} base line extrapolated length"]
+    print(f"  base line extrapolated: {carried:.2f} mm")
+    assert 4.0 < carried < 6.0
     _check_tenting_and_billow(model, got, ph)
     # contact within the model's own error: the sides it finds touching are that close
     p95 = max(q["reconstruction_p95_mm"] for q in model.quality.values())
