@@ -51,7 +51,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import InputError
-from .leaflet_rims import arclength, smooth_arc
+from .leaflet_rims import arclength, at_fractions, smooth_arc
 from .measures import best_fit_plane, minimal_surface, polyline_length, resample_closed, triangle_areas
 
 #: Coaptation height percentiles, SlicerHeart's.
@@ -403,7 +403,7 @@ def _contact_columns(leaf: dict, other, tolerance_mm: float):
     gap = gap.reshape(rows, cols).copy()
     plain = plain.reshape(rows, cols)
     # the free edge's rim row meets the neighbour end-on or side-on: any way it faces
-    has_rim = _free_edge_rim(leaf["surfaces"], leaf["grid"]) is not None
+    has_rim = leaf["rim"] is not None
     if has_rim:
         gap[-1] = plain[-1]
     found, strips = [], []
@@ -595,6 +595,7 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
             solid = _closed_sides(leaf["surfaces"], leaf["grid"])
             leaf["solid"] = solid
             leaf["locator"] = (SurfaceLocator(solid), cKDTree(solid.points), solid.face_normals())
+            leaf["rim"] = _free_edge_rim(leaf["surfaces"], leaf["grid"])
 
     one = _contact_columns(first, second["locator"], tolerance_mm)
     two = _contact_columns(second, first["locator"], tolerance_mm)
@@ -607,7 +608,7 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
     # half a thickness, its jitter does not add to its length.
     thick = float(np.median(first["surfaces"]["medial"].point_data["thickness"]))
     half = 0.5 * thick
-    rim = _free_edge_rim(first["surfaces"], first["grid"])
+    rim = first["rim"]
     base_runs, margin_runs, over_crest, carried = [], [], [], 0.0
     for part in _column_runs(found, thick):
         run = [found[i] for i in part]
@@ -648,11 +649,11 @@ def _despiked(points: np.ndarray, width: int = 9) -> np.ndarray:
 
 
 def _densify(curve: np.ndarray, step: float) -> np.ndarray:
-    d = arclength(curve)
-    if d[-1] <= 0:
+    """An open curve at points evenly spaced along it, at most ``step`` mm apart."""
+    length = arclength(curve)[-1]
+    if length <= 0:
         return curve
-    s = np.linspace(0, d[-1], max(2, int(np.ceil(d[-1] / step)) + 1))
-    return np.stack([np.interp(s, d, curve[:, k]) for k in range(3)], 1)
+    return at_fractions(curve, np.linspace(0.0, 1.0, max(2, int(np.ceil(length / step)) + 1)))
 
 
 def coaptation_measurements(surfaces: dict, grids: dict, pairs, tolerance_mm: float, lines: dict | None = None,
@@ -662,7 +663,7 @@ def coaptation_measurements(surfaces: dict, grids: dict, pairs, tolerance_mm: fl
     ``lines``, when given, receives {(L1, L2): (base line, margin line, notch)} ((K, 3)
     mm; the notch: `coaptation_pair`'s).
     ``cache``: a dict kept between calls on the same surfaces (with other tolerances):
-    the leaflets' solids, locators and gaps are found once."""
+    the leaflets' solids, locators, free-edge rims and gaps are found once."""
     out = {}
     leaves = cache if cache is not None else {}
     for n1, n2 in pairs:
