@@ -375,9 +375,9 @@ def _contact_columns(leaf: dict, other, tolerance_mm: float):
     A column touches where its gaps stay within the tolerance over at least two rows, or
     at its free edge's rim (a free edge meeting the neighbour end-on). The base point is
     where the column parts from the neighbour (`_parting`); the margin the contact's end
-    towards the free edge, where that is the rim (the tip of the rounded edge) half a
-    thickness above it, where the rounding starts. Per column also its direction at the
-    base (towards the free edge), whether, half a thickness above the base, the gap
+    towards the free edge, where that is the rim (the tip of the rounded edge) where the
+    rounding starts, half a thickness above it (`_rim_margins`). Per column also its
+    direction at the base (towards the free edge), whether, half a thickness above the base, the gap
     grows faster across the column than up it (`_across`: parting side by side), and
     whether its contact reaches the free edge's rim.
     """
@@ -406,6 +406,7 @@ def _contact_columns(leaf: dict, other, tolerance_mm: float):
     has_rim = leaf["rim"] is not None
     if has_rim:
         gap[-1] = plain[-1]
+        margins = _rim_margins(leaf["surfaces"]["medial"].points.reshape(rows, cols, 3), pts[-1], thick[-1])
     found, strips = [], []
     for j in range(cols):
         idx = np.flatnonzero(gap[:, j] <= tolerance_mm)
@@ -433,9 +434,12 @@ def _contact_columns(leaf: dict, other, tolerance_mm: float):
         p, stop = col[k1], ell[k1]
         if at_rim:  # the rim row: the tip of the rounded edge; its rounding starts half a thickness above
             k1 = rows - 1
-            along = col[k1] - col[k1 - 1]
-            p = col[k1] - 0.5 * thick[k1, j] * along / max(np.linalg.norm(along), 1e-12)
-            stop = ell[k1] - 0.5 * thick[k1, j]
+            p = margins[j]
+            # the column runs from its last chart row straight to p (the rim row's own point
+            # may lie along the rim from it)
+            col = np.vstack([col[:-1], p])
+            ell = np.r_[ell[:-1], ell[-2] + np.linalg.norm(p - col[-2])]
+            stop = ell[-1]
         start = min(start, stop)
         b = np.array([np.interp(start, ell, col[:, q]) for q in range(3)])
         # the column's direction there, towards the free edge
@@ -458,6 +462,28 @@ def _contact_columns(leaf: dict, other, tolerance_mm: float):
         quads = np.stack([c0[:-1], c0[1:], c1[1:], c1[:-1]], 1)
         area += float(triangle_areas(quads[:, [0, 1, 2]]).sum() + triangle_areas(quads[:, [0, 2, 3]]).sum())
     return found, area
+
+
+def _rim_margins(medial: np.ndarray, side_rim: np.ndarray, thickness_mm: np.ndarray) -> np.ndarray:
+    """Where a chart leaflet's side stops along its free edge, per column ((columns, 3)
+    mm): half a thickness up the column from the rim (the tip of the rounded edge, the
+    medial grid's last row) and half a thickness across towards that side (``side_rim``,
+    the side's rim row), square to both the column and the rim.
+
+    The side's own rim row lies along the chart's normal at its last row, which tilts
+    where the chart's fields meet the chart's edge (a few degrees along the free edge,
+    tens of degrees by the commissural corners); the column's last stretch and the rim
+    are each placed to a few hundredths of a millimetre.
+    """
+    tip = medial[-1]
+    along = np.gradient(tip, axis=0)
+    along /= np.maximum(np.linalg.norm(along, axis=1, keepdims=True), 1e-12)
+    up = tip - medial[-2]
+    up -= np.einsum("ij,ij->i", up, along)[:, None] * along
+    up /= np.maximum(np.linalg.norm(up, axis=1, keepdims=True), 1e-12)
+    across = np.cross(up, along)
+    across *= np.sign(np.einsum("ij,ij->i", across, side_rim - tip))[:, None]
+    return tip + 0.5 * thickness_mm[:, None] * (across - up)
 
 
 def _column_runs(found: list, join_mm: float = 0.0) -> list:
@@ -520,8 +546,9 @@ def _free_edge_rim(surfaces: dict, grid: tuple[int, int]) -> np.ndarray | None:
 def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, rim: np.ndarray,
                     thickness_mm: float) -> tuple[np.ndarray, np.ndarray, float]:
     """A run's base and margin lines carried on to the commissures where the run ends
-    within a thickness (along the free edge's rim ``rim``, `_free_edge_rim`) of the
-    chart's first or last column; and the length of base line carried on (mm).
+    within two thicknesses (along the free edge's rim ``rim``, `_free_edge_rim`) of the
+    chart's first or last column, the stretch where the model is unsure of its sides
+    (below); and the length of base line carried on (mm).
 
     The chart stops a rim band (about a thickness) short of each commissural edge, and
     over the two thicknesses before that the modelled sides of both leaflets bend towards
@@ -542,17 +569,17 @@ def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, rim: np.nda
     for last in (True, False):
         cs = run if last else run[::-1]
         to_edge = along_rim[-1] - along_rim[cs[-1][0]] if last else along_rim[cs[-1][0]]
-        if to_edge > thickness_mm:
+        if to_edge > 2.0 * thickness_mm:
             continue
         corner = rim[-1] if last else rim[0]
         b, m = (base, margin) if last else (base[::-1], margin[::-1])
         # (m may carry a point added at the other end, at its start: its last points are cs's)
-        short = 0
         if any(f[6] for f in run):
-            back = arclength(m[::-1][:len(cs)])
-            while short < len(cs) - 1 and not cs[-1 - short][6] and back[short] <= 2.0 * thickness_mm:
-                short += 1
-        m, _ = _straight_on(m[:len(m) - short], corner, 0.0, 2.0 * thickness_mm)
+            back = np.abs(along_rim[[f[0] for f in cs[::-1]]] - along_rim[cs[-1][0]])
+            unsure = [k for k in range(min(len(cs), len(m)) - 1)
+                      if back[k] <= 2.0 * thickness_mm and not cs[-1 - k][6]]
+            m = np.delete(m, [len(m) - 1 - k for k in unsure], axis=0)
+        m, _ = _straight_on(m, corner, 0.0, 2.0 * thickness_mm)
         b, added = _straight_on(b, corner, 2.0 * thickness_mm, 4.0 * thickness_mm)
         carried += added
         base, margin = (b, m) if last else (b[::-1], m[::-1])
@@ -583,7 +610,7 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
     thickness apart; through the touching columns' base (smoothed) and margin points,
     carried on to the commissures on a chart model's surfaces, `_to_commissures`), "base",
     "margin" (those joined), "carried" (mm, the length of base line carried on), "area"
-    (mm*mm, the mean over both leaflets), "notch" (the base points where the columns part
+    (mm*mm, the mean over both leaflets, and the band the lines are carried on over), "notch" (the base points where the columns part
     over the crest, not side by side: `_across`; `_despiked`), "heights" (mm, at points
     0.1 mm apart along the base line) and "gap" (mm, the median over the touching columns
     of the gap the sides keep where they touch).
@@ -609,7 +636,7 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
     thick = float(np.median(first["surfaces"]["medial"].point_data["thickness"]))
     half = 0.5 * thick
     rim = first["rim"]
-    base_runs, margin_runs, over_crest, carried = [], [], [], 0.0
+    base_runs, margin_runs, over_crest, carried, end_area = [], [], [], 0.0, 0.0
     for part in _column_runs(found, thick):
         run = [found[i] for i in part]
         over = _off_the_side(run, first["grid"][1]) if centre else run
@@ -619,8 +646,14 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
             base = np.array([f[1] for f in over])
             base = smooth_arc(base, half) if len(base) >= 5 else base
             if rim is not None:
+                found_ends = (base[[0, -1]], margin[[0, -1]])
                 base, margin, added = _to_commissures(run, base, margin, rim, thick)
                 carried += added
+                # the band the lines are carried on over, from the end columns to the lines' ends
+                for k, f in ((0, run[0]), (-1, run[-1])):
+                    if not (np.allclose(base[k], found_ends[0][k]) and np.allclose(margin[k], found_ends[1][k])):
+                        corners = np.array([[f[1], base[k], margin[k]], [f[1], margin[k], f[2]]])
+                        end_area += float(triangle_areas(corners).sum())
             base_runs.append(base)
         margin_runs.append(margin)
     if not base_runs:
@@ -630,7 +663,7 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
     margin = np.vstack([_densify(m, 0.05) for m in margin_runs])
     base_pts = np.vstack([_densify(b, 0.1) for b in base_runs])
     heights = cKDTree(margin).query(base_pts)[0]
-    return {"area": 0.5 * (area + two[1]), "base": np.vstack(base_runs), "margin": np.vstack(margin_runs),
+    return {"area": 0.5 * (area + two[1]) + end_area, "base": np.vstack(base_runs), "margin": np.vstack(margin_runs),
             "notch": _despiked(np.array([f[1] for f in over_crest if not f[5]]).reshape(-1, 3)),
             "base_runs": base_runs, "margin_runs": margin_runs, "carried": carried,
             "heights": heights,

@@ -101,6 +101,30 @@ def test_closed_family_meshes(family):
             assert points > 5 and abs(off) < 0.2, (name, points, off)
 
 
+def test_mid_sheet_by_the_free_edge_is_unbiased():
+    """The mid-sheet along the last twentieth of the chart towards the free edge, where an
+    atrial point a band in from the rim can pair round the rounded edge with the tip:
+    such pairs give no mid-sheet samples. Measured on the default closed phantom: the
+    mid-sheet +0.001 / -0.001 mm off the construction's on average (p95 0.017 / 0.013),
+    its normal at the chart's edge 1.3 deg off; with those pairs it was +0.030 / +0.020
+    mm (p95 0.088 / 0.057) and 5.1 / 3.7 deg."""
+    ph = make_closed_phantom(FAMILY["default"], n_s=60, n_t=120, n_cap=8)
+    model = mg.analyze(ph.leaflets, CHART)
+    s, t = np.meshgrid(np.linspace(0.95, 1.0, 11), np.linspace(0.15, 0.85, 141), indexing="ij")
+    S, T = np.meshgrid(np.linspace(0.8, 1.0, 400), np.linspace(0.0, 1.0, 1500), indexing="ij")
+    for name, leaf in model.leaflets.items():
+        truth = ph.truth.leaflets[name]
+        m, n, _ = leaf.mid_sheet(s.ravel(), t.ravel())
+        points, normals = truth.mid_sheet(S, T).reshape(-1, 3), truth.normal(S, T).reshape(-1, 3)
+        _, i = cKDTree(points).query(m)
+        off = np.einsum("ij,ij->i", m - points[i], normals[i])
+        tilt = np.degrees(np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", n, normals[i])), 0.0, 1.0)))
+        print(f"\n{name}: mid-sheet by the free edge {off.mean():+.4f} mm (p95 {np.percentile(np.abs(off), 95):.4f}), "
+              f"normal at the edge {np.median(tilt[s.ravel() == 1.0]):.1f} deg")
+        assert abs(off.mean()) < 0.01 and np.percentile(np.abs(off), 95) < 0.04, name
+        assert np.median(tilt[s.ravel() == 1.0]) < 3.0, name
+
+
 @pytest.mark.parametrize("family", ["default", "three_leaflet"])
 def test_closed_family_label_maps(family):
     """The label-map route: leaflets voxelised at 0.5 mm, surfaces as the library makes
