@@ -25,7 +25,8 @@ the level it keeps over the contact, extrapolated to zero from the rows just abo
 point is the contact's end; where that reaches the chart's last row (the chart stops a
 rim band short of the free edge, where the model's sides are extrapolated straight to the
 rim) the contact runs on to the free edge, whose modelled rim is the tip of the rounded
-edge, and the margin is half a thickness above that tip, where the rounding starts.
+edge, and the margin is where the rounding starts: half a thickness up the column from
+that tip and half a thickness across, square to the column and the rim (`_rim_margins`).
 A chart model stops a rim band short of the commissural edges and is least sure over the
 two thicknesses before that, so where the contact runs to the chart's first or last
 columns the two lines, less those unsure points, run on straight to the plane through the
@@ -33,7 +34,8 @@ commissure (the corner where the free edge meets the commissural edge) across th
 (`_to_commissures`; "... base line extrapolated length" says how much of the base line
 that is); a break in the contact whose base points lie within a thickness of each other
 does not split the lines.
-"Coaptation <L1> - <L2> area (3D)" (the mean of the contact areas on both leaflets),
+"Coaptation <L1> - <L2> area (3D)" (the mean of the contact areas on both leaflets, and
+the band the lines are carried on over at the commissures),
 "... base line length", "... margin line length" (along the touching columns),
 "... leaflet distance (median)" (the gap the sides keep where they touch), "... height
 (min|mean|max)" and its 10th-90th percentiles, the height being SlicerHeart's: from points
@@ -375,9 +377,9 @@ def _contact_columns(leaf: dict, other, tolerance_mm: float):
     A column touches where its gaps stay within the tolerance over at least two rows, or
     at its free edge's rim (a free edge meeting the neighbour end-on). The base point is
     where the column parts from the neighbour (`_parting`); the margin the contact's end
-    towards the free edge, where that is the rim (the tip of the rounded edge) where the
-    rounding starts, half a thickness above it (`_rim_margins`). Per column also its
-    direction at the base (towards the free edge), whether, half a thickness above the base, the gap
+    towards the free edge; where that end is the rim (the tip of the rounded edge), the
+    margin is where the rounding starts, half a thickness above it (`_rim_margins`). Per
+    column also its direction at the base (towards the free edge), whether, half a thickness above the base, the gap
     grows faster across the column than up it (`_across`: parting side by side), and
     whether its contact reaches the free edge's rim.
     """
@@ -482,7 +484,7 @@ def _rim_margins(medial: np.ndarray, side_rim: np.ndarray, thickness_mm: np.ndar
     up -= np.einsum("ij,ij->i", up, along)[:, None] * along
     up /= np.maximum(np.linalg.norm(up, axis=1, keepdims=True), 1e-12)
     across = np.cross(up, along)
-    across *= np.sign(np.einsum("ij,ij->i", across, side_rim - tip))[:, None]
+    across *= np.where(np.einsum("ij,ij->i", across, side_rim - tip) >= 0.0, 1.0, -1.0)[:, None]
     return tip + 0.5 * thickness_mm[:, None] * (across - up)
 
 
@@ -544,11 +546,12 @@ def _free_edge_rim(surfaces: dict, grid: tuple[int, int]) -> np.ndarray | None:
 
 
 def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, rim: np.ndarray,
-                    thickness_mm: float) -> tuple[np.ndarray, np.ndarray, float]:
+                    thickness_mm: float) -> tuple[np.ndarray, np.ndarray, float, tuple]:
     """A run's base and margin lines carried on to the commissures where the run ends
     within two thicknesses (along the free edge's rim ``rim``, `_free_edge_rim`) of the
     chart's first or last column, the stretch where the model is unsure of its sides
-    (below); and the length of base line carried on (mm).
+    (below); the length of base line carried on (mm); and, at the lines' start and at
+    their end, whether the base line and whether the margin were carried on there.
 
     The chart stops a rim band (about a thickness) short of each commissural edge, and
     over the two thicknesses before that the modelled sides of both leaflets bend towards
@@ -562,9 +565,9 @@ def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, rim: np.nda
     thicknesses is left as found. (Where a third leaflet meets the pair, at a
     three-leaflet valve's centre, the contact ends mid-chart: not carried on there.)
     """
-    carried = 0.0
+    carried, ends = 0.0, [(False, False), (False, False)]
     if len(base) < 2 or arclength(base)[-1] < 6.0 * thickness_mm:
-        return base, margin, carried
+        return base, margin, carried, tuple(ends)
     along_rim = arclength(rim)
     for last in (True, False):
         cs = run if last else run[::-1]
@@ -579,11 +582,12 @@ def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, rim: np.nda
             unsure = [k for k in range(min(len(cs), len(m)) - 1)
                       if back[k] <= 2.0 * thickness_mm and not cs[-1 - k][6]]
             m = np.delete(m, [len(m) - 1 - k for k in unsure], axis=0)
-        m, _ = _straight_on(m, corner, 0.0, 2.0 * thickness_mm)
+        m, reach = _straight_on(m, corner, 0.0, 2.0 * thickness_mm)
         b, added = _straight_on(b, corner, 2.0 * thickness_mm, 4.0 * thickness_mm)
         carried += added
+        ends[int(last)] = (added > 0, reach > 0)
         base, margin = (b, m) if last else (b[::-1], m[::-1])
-    return base, margin, carried
+    return base, margin, carried, tuple(ends)
 
 
 def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool = False) -> dict | None:
@@ -646,13 +650,13 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
             base = np.array([f[1] for f in over])
             base = smooth_arc(base, half) if len(base) >= 5 else base
             if rim is not None:
-                found_ends = (base[[0, -1]], margin[[0, -1]])
-                base, margin, added = _to_commissures(run, base, margin, rim, thick)
+                base, margin, added, ends = _to_commissures(run, base, margin, rim, thick)
                 carried += added
                 # the band the lines are carried on over, from the end columns to the lines' ends
-                for k, f in ((0, run[0]), (-1, run[-1])):
-                    if not (np.allclose(base[k], found_ends[0][k]) and np.allclose(margin[k], found_ends[1][k])):
-                        corners = np.array([[f[1], base[k], margin[k]], [f[1], margin[k], f[2]]])
+                for k, f, (base_on, margin_on) in ((0, run[0], ends[0]), (-1, run[-1], ends[1])):
+                    if base_on or margin_on:
+                        b_end, m_end = (base[k] if base_on else f[1]), (margin[k] if margin_on else f[2])
+                        corners = np.array([[f[1], b_end, m_end], [f[1], m_end, f[2]]])
                         end_area += float(triangle_areas(corners).sum())
             base_runs.append(base)
         margin_runs.append(margin)

@@ -514,8 +514,8 @@ def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings,
     # sample half-way to the tip, off the middle by up to a quarter of the thickness:
     # such a point still gives its offset from the mid-sheet (the thickness), not a sample of it.
     rims = cKDTree(np.vstack([annulus, free]))
-    across = rims.query(q.points)[0] >= 0.5 * rims.query(p)[0]
-    idx, p, med, thick, across = idx[keep], p[keep], med[keep], thick[keep], across[keep]
+    mid_pair = rims.query(q.points)[0] >= 0.5 * rims.query(p)[0]
+    idx, p, med, thick, mid_pair = idx[keep], p[keep], med[keep], thick[keep], mid_pair[keep]
     weights = atrial.vertex_areas()[idx]
     s_, t_ = uv[idx, 0], uv[idx, 1]
     v_idx = np.arange(ventricular.n_points)
@@ -530,7 +530,7 @@ def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings,
                         "the leaflet from its atrial side; is it a thin leaflet with two sides?")
     vp, v_uv, v_med = vp[inside], v_uv[inside], 0.5 * (vp + foot.points)[inside]
     v_weights = ventricular.vertex_areas()[v_idx][inside]
-    both_s, both_t = np.r_[s_[across], v_uv[:, 0]], np.r_[t_[across], v_uv[:, 1]]
+    both_s, both_t = np.r_[s_[mid_pair], v_uv[:, 0]], np.r_[t_[mid_pair], v_uv[:, 1]]
     width = 0.5 * (polyline_length(annulus, closed=False) + polyline_length(free, closed=False))
     area = float(areas.sum())
     spacing = np.sqrt(area / max(atrial.n_points + ventricular.n_points, 1))
@@ -542,9 +542,9 @@ def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings,
                                         max_empty=0.05)
         K = k_auto if K is None else K
         L = l_auto if L is None else L
-    local = axes.to_local(np.vstack([med[across], v_med]))
+    local = axes.to_local(np.vstack([med[mid_pair], v_med]))
     spec = settled_spectral_settings(settings, K, L)
-    sheet_fitter = ChartFitter(both_s, both_t, np.r_[weights[across], v_weights], K, L, spec, chart_gaps)
+    sheet_fitter = ChartFitter(both_s, both_t, np.r_[weights[mid_pair], v_weights], K, L, spec, chart_gaps)
     medial = {k: sheet_fitter.fit(local[:, j]) for j, k in enumerate(MEDIAL)}
     leaf = ChartLeaflet(name, medial, None, axes, 1.0, annulus, free[corners[0]:corners[1] + 1],
                         np.stack([annulus[0], annulus[-1]]),

@@ -355,7 +355,8 @@ def test_coaptation_lines_carried_on_to_the_commissures():
     for at_rim, trimmed in ((np.ones(len(js), bool), 0), (np.zeros(len(js), bool), 0), (short_by_the_end, 9)):
         run = _columns(js, rise, np.full(len(js), -2.0), at_rim)
         base, margin = np.array([f[1] for f in run]), np.array([f[2] for f in run])
-        b, m, carried = _to_commissures(run, base, margin, rim, thick)
+        b, m, carried, ends = _to_commissures(run, base, margin, rim, thick)
+        assert ends == ((True, True), (True, True))
         for got_line, z in ((b, 0.0), (m, -2.0)):
             assert got_line[0, 0] == pytest.approx(0.0) and got_line[-1, 0] == pytest.approx(30.0)
             assert np.allclose(got_line[:, 2], z)  # the risen partings are gone, and only they
@@ -368,20 +369,21 @@ def test_coaptation_lines_carried_on_to_the_commissures():
     zigzag = np.ones(len(js), bool)
     zigzag[[-2, -4, -7, 1, 3]] = False  # 0.25-1.5 mm from the ends
     zigzag[60] = False  # mid-chart: kept
-    run = _columns(js, rise, np.full(len(js), -2.0), zigzag)
+    run = _columns(js, rise, np.where(zigzag, -2.0, -1.5), zigzag)  # those stop 0.5 mm higher
     base, margin = np.array([f[1] for f in run]), np.array([f[2] for f in run])
-    _, m, _ = _to_commissures(run, base, margin, rim, thick)
-    assert len(m) == len(margin) - 5 + 2 and np.allclose(m[:, 2], -2.0)
+    _, m, _, _ = _to_commissures(run, base, margin, rim, thick)
+    assert len(m) == len(margin) - 5 + 2 and np.sum(m[:, 2] == -1.5) == 1  # only the mid-chart one
     # a run ending 1.5 mm (one and a half thicknesses) from the chart's first column: carried on
     run = _columns(js[4:], np.zeros(len(js) - 4), np.full(len(js) - 4, -2.0), np.ones(len(js) - 4))
     base, margin = np.array([f[1] for f in run]), np.array([f[2] for f in run])
-    b, m, _ = _to_commissures(run, base, margin, rim, thick)
-    assert b[0, 0] == pytest.approx(0.0) and m[0, 0] == pytest.approx(0.0)
+    b, m, _, ends = _to_commissures(run, base, margin, rim, thick)
+    assert b[0, 0] == pytest.approx(0.0) and m[0, 0] == pytest.approx(0.0) and ends[0] == (True, True)
     # a run ending 3 mm (three thicknesses) from the chart's first column: left as found there
     run = _columns(js[12:], np.zeros(len(js) - 12), np.full(len(js) - 12, -2.0), np.ones(len(js) - 12))
     base, margin = np.array([f[1] for f in run]), np.array([f[2] for f in run])
-    b, m, _ = _to_commissures(run, base, margin, rim, thick)
+    b, m, _, ends = _to_commissures(run, base, margin, rim, thick)
     assert np.allclose(b[0], base[0]) and np.allclose(m[0], margin[0]) and b[-1, 0] == pytest.approx(30.0)
+    assert ends[0] == (False, False) and ends[1] == (True, True)
     # a missing column (bases 0.5 mm apart) joins; five missing (1.5 mm) split
     found = [f for f in _columns(js, 0 * js, 0 * js - 2.0, np.ones(len(js))) if f[0] not in (40, 80, 81, 82, 83, 84)]
     runs = _column_runs(found, thick)
