@@ -182,20 +182,8 @@ class ChartLeaflet:
         """{"atrial", "ventricular", "medial"} meshes on an n_s x n_t chart grid plus the rim
         rows (`medial_grid`), input coordinates; point data ``s``, ``t``, ``rim`` (1 on the
         rim rows), and on the medial ``thickness`` (mm)."""
-        m, n, thick, S, T, rim = (a.reshape(-1, *a.shape[2:]) for a in self.medial_grid(level, n_s, n_t))
-        faces = grid_faces(n_s + 2, n_t)
-        out = {}
-        for name, sign in (("atrial", 0.5), ("ventricular", -0.5), ("medial", 0.0)):
-            pts = m + sign * thick[:, None] * n
-            mesh = Mesh(pts, faces)
-            # outward: the atrial side along +n, the ventricular along -n, the medial with +n
-            probe = np.einsum("ij,ij->i", mesh.face_normals(), n[faces[:, 0]])
-            if (probe.mean() < 0) != (sign < 0):
-                mesh = Mesh(pts, faces[:, ::-1].copy())
-            mesh.point_data.update({"s": S, "t": T, "rim": rim})
-            out[name] = mesh
-        out["medial"].point_data["thickness"] = thick
-        return out
+        m, n, thick, S, T, rim = self.medial_grid(level, n_s, n_t)
+        return grid_sides(m, n, thick, {"s": S, "t": T, "rim": rim})
 
     def solid(self, level=None, n_s: int = 40, n_t: int = 120) -> Mesh:
         """Both sides joined along their edges into one closed solid."""
@@ -245,6 +233,29 @@ class ChartLeaflet:
 
 
 # ============================================================== valve level
+
+
+def grid_sides(points: np.ndarray, normals: np.ndarray, thickness_mm: np.ndarray, point_data: dict | None = None) -> dict:
+    """{"atrial", "ventricular", "medial"} grid meshes of a leaflet from its mid-sheet on a
+    (rows, columns) grid: ``points`` and unit ``normals`` (towards the atrium) (rows,
+    columns, 3), ``thickness_mm`` (rows, columns); each side half a thickness along the
+    normal, faces oriented outwards (the atrial side along +n, the ventricular along -n,
+    the medial with +n); each carries ``point_data`` (arrays of rows x columns values),
+    and the medial also ``thickness``."""
+    rows, cols = thickness_mm.shape
+    m, n, thick = points.reshape(-1, 3), normals.reshape(-1, 3), thickness_mm.ravel()
+    faces = grid_faces(rows, cols)
+    out = {}
+    for name, sign in (("atrial", 0.5), ("ventricular", -0.5), ("medial", 0.0)):
+        pts = m + sign * thick[:, None] * n
+        mesh = Mesh(pts, faces)
+        probe = np.einsum("ij,ij->i", mesh.face_normals(), n[faces[:, 0]])
+        if (probe.mean() < 0) != (sign < 0):
+            mesh = Mesh(pts, faces[:, ::-1].copy())
+        mesh.point_data.update({k: np.asarray(v).ravel() for k, v in (point_data or {}).items()})
+        out[name] = mesh
+    out["medial"].point_data["thickness"] = thick
+    return out
 
 
 def _valve_axis(sides: dict, rims: np.ndarray) -> np.ndarray:
@@ -479,7 +490,8 @@ def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings,
     # model's surfaces stop where its samples stop instead of extrapolating (the rims
     # themselves are the annulus / free-edge curves).
     band = max(settings.rim_band_mm, 1.0 * sides.thickness_mm)
-    away = cKDTree(np.vstack([annulus, free])).query(atrial_full.points)[0] > band
+    rims = cKDTree(np.vstack([annulus, free]))
+    away = rims.query(atrial_full.points)[0] > band
     inner = np.all(away[atrial_full.faces], axis=1)
     if inner.sum() < 32:
         raise MeshError(f"leaflet {name!r} has almost nothing more than {band:.2f} mm from its rim; "
@@ -513,7 +525,6 @@ def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings,
     # point less than half as far from the rim as its atrial one) would put the mid-sheet
     # sample half-way to the tip, off the middle by up to a quarter of the thickness:
     # such a point still gives its offset from the mid-sheet (the thickness), not a sample of it.
-    rims = cKDTree(np.vstack([annulus, free]))
     mid_pair = rims.query(q.points)[0] >= 0.5 * rims.query(p)[0]
     idx, p, med, thick, mid_pair = idx[keep], p[keep], med[keep], thick[keep], mid_pair[keep]
     weights = atrial.vertex_areas()[idx]

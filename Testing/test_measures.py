@@ -397,6 +397,7 @@ def _chart_layout_sides(leaf, n_s=150, n_t=120, band_mm=1.0):
     by arclength at the columns' fractions from corner to corner (as the model resamples
     its traced rim, so by the commissures a column meets the rim off to one side)."""
     from MitralGeomLib.leaflet_rims import arclength, at_fractions
+    from MitralGeomLib.leaflets import grid_sides
 
     dense = np.linspace(0.0, 1.0, 4001)
     along_edge = arclength(leaf.mid_sheet(np.ones_like(dense), dense))
@@ -415,16 +416,7 @@ def _chart_layout_sides(leaf, n_s=150, n_t=120, band_mm=1.0):
     thick = np.concatenate([thick, thick[-1:]])
     rim = np.zeros(thick.shape, np.int8)
     rim[-1] = 1
-    faces = grid_faces(n_s + 1, n_t)
-    out = {}
-    for side, sign in (("atrial", 0.5), ("ventricular", -0.5), ("medial", 0.0)):
-        mesh = Mesh((mid + sign * thick[..., None] * normal).reshape(-1, 3), faces)
-        if (np.einsum("ij,ij->i", mesh.face_normals(), normal.reshape(-1, 3)[faces[:, 0]]).mean() < 0) != (sign < 0):
-            mesh = Mesh(mesh.points, faces[:, ::-1].copy())
-        mesh.point_data["rim"] = rim.ravel()
-        out[side] = mesh
-    out["medial"].point_data["thickness"] = thick.ravel()
-    return out, (n_s + 1, n_t)
+    return grid_sides(mid, normal, thick, {"rim": rim}), (n_s + 1, n_t)
 
 
 @pytest.mark.parametrize("shape", ["default", "flat_saddle"])
