@@ -824,13 +824,21 @@ def test_label_map_route_tenting_and_billow_heights(shape):
     height at 11.7 mm, and single misplaced columns' partings at 7.6 mm; they are no longer
     the notch. What is left is where the coaptation base is found: the leaflets part at a
     grazing angle (the gap grows as the square of the distance over about 8 mm), so the
-    label surfaces' voxel-scale error moves it by tenths of a millimetre."""
+    label surfaces' voxel-scale error moves it: measured, along 22-31% of the base line
+    more than 0.5 mm above or below the band's top, by up to 1.3 mm (where it dips, the
+    sides keep 0.1-0.2 mm apart below the band's top: the label surfaces in places, the
+    model elsewhere, so the gap rises through the contact). The tenting height's
+    notch is the deepest of the base points whose columns part over the crest, less
+    single-column spikes (`coaptation._despiked`), so it can sit as deep as those stretches."""
     from MitralGeomLib import imaging
+    from MitralGeomLib.leaflet_rims import arclength
     from MitralGeomLib.phantom_closed import closed_phantom_labelmap
+    from MitralGeomLib.valve_measures import leaflet_coaptation
 
     ph = make_closed_phantom(FAMILY[shape])
     image, labels = closed_phantom_labelmap(ph, spacing=0.5)
-    got = mg.analyze(imaging.label_surfaces(image, labels), CHART).measurements()
+    model = mg.analyze(imaging.label_surfaces(image, labels), CHART)
+    got = model.measurements()
     truth = _truth_tenting(ph)
     print("\nlabel maps (model / truth):", {k: (round(got[k], 3), round(truth[k], 3))
                                             for k in ("Tenting height", "Billow height")})
@@ -845,6 +853,18 @@ def test_label_map_route_tenting_and_billow_heights(shape):
     band = _band_truth(ph.truth.leaflets["anterior"])
     assert abs(got[f"{pre} height (mean)"] - band["heights"].mean()) < 0.25
     assert abs(got[f"{pre} base line length"] / band["base line length"] - 1) < 0.15
+    # the base line against the band's top, height for height (along the valve axis, at
+    # the band top's nearest point in plan): README's "good to about a millimetre locally"
+    _, lines = leaflet_coaptation(model, float(np.median(model.surfaces()["medial"].point_data["thickness"])))
+    base = ph.truth.to_valve(lines[("anterior", "posterior")][0])
+    leaf, t = ph.truth.leaflets["anterior"], np.linspace(0.0, 1.0, 3000)
+    top = ph.truth.to_valve(leaf.atrial(leaf.band_start(t), t))
+    dz = base[:, 2] - top[cKDTree(top[:, :2]).query(base[:, :2])[1], 2]
+    step = np.diff(arclength(base))
+    off = step[np.abs(dz[1:]) > 0.5].sum() / step.sum()
+    print(f"  base line against the band's top: {dz.min():+.2f} to {dz.max():+.2f} mm, "
+          f"more than 0.5 mm off along {100 * off:.0f}% of it")
+    assert np.abs(dz).max() < 1.5 and off < 0.4
 
 
 @pytest.mark.parametrize("shape", ["flat_saddle", "default"])
