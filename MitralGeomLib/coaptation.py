@@ -379,9 +379,9 @@ def _contact_columns(leaf: dict, other, tolerance_mm: float):
     where the column parts from the neighbour (`_parting`); the margin the contact's end
     towards the free edge; where that end is the rim (the tip of the rounded edge), the
     margin is where the rounding starts, half a thickness above it (`_rim_margins`). Per
-    column also its direction at the base (towards the free edge), whether, half a thickness above the base, the gap
-    grows faster across the column than up it (`_across`: parting side by side), and
-    whether its contact reaches the free edge's rim.
+    column also its direction at the base (towards the free edge), whether, half a
+    thickness above the base, the gap grows faster across the column than up it
+    (`_across`: parting side by side), and whether its contact reaches the free edge's rim.
     """
     rows, cols = leaf["grid"]
     solid = leaf["solid"]
@@ -614,10 +614,11 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
     thickness apart; through the touching columns' base (smoothed) and margin points,
     carried on to the commissures on a chart model's surfaces, `_to_commissures`), "base",
     "margin" (those joined), "carried" (mm, the length of base line carried on), "area"
-    (mm*mm, the mean over both leaflets, and the band the lines are carried on over), "notch" (the base points where the columns part
-    over the crest, not side by side: `_across`; `_despiked`), "heights" (mm, at points
-    0.1 mm apart along the base line) and "gap" (mm, the median over the touching columns
-    of the gap the sides keep where they touch).
+    (mm*mm, the mean over both leaflets, and the band the lines are carried on over),
+    "notch" (the base points where the columns part over the crest, not side by side:
+    `_across`; `_despiked`), "heights" (mm, at points 0.1 mm apart along the base line)
+    and "gap" (mm, the median over the touching columns of the gap the sides keep where
+    they touch).
     """
     from .closest import SurfaceLocator
 

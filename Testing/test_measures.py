@@ -266,7 +266,8 @@ def _even(curve, step):
 def _band_truth(leaf, n=2000, t=None):
     """The coaptation band on the truth atrial side: base line (band top), margin line
     (free edge), SlicerHeart heights (from points evenly spaced along the base line to the
-    closest point of the margin line), area; over chart t (one run, sorted), else all of it."""
+    closest point of the margin line), area, and the base line's points ("base", at the
+    chart t); over chart t (one run, sorted), else all of it."""
     t = np.linspace(0, 1, n) if t is None else np.asarray(t, float)
     base, margin = leaf.atrial(leaf.band_start(t), t), leaf.atrial(np.ones(len(t)), t)
     length = lambda c: np.linalg.norm(np.diff(c, axis=0), axis=1).sum()  # noqa: E731
@@ -275,7 +276,7 @@ def _band_truth(leaf, n=2000, t=None):
     band = (S >= leaf.band_start(T[0])[None, :]) & (T >= t[0]) & (T <= t[-1])
     area = np.where(band, np.linalg.norm(np.cross(Ps, Pt), axis=-1), 0.0).mean()
     return {"base line length": length(base), "margin line length": length(margin), "heights": heights,
-            "area (3D)": area}
+            "area (3D)": area, "base": base}
 
 
 def test_tenting_and_billow_against_the_flat_phantom():
@@ -857,8 +858,7 @@ def test_label_map_route_tenting_and_billow_heights(shape):
     # the band top's nearest point in plan): README's "good to about a millimetre locally"
     _, lines = leaflet_coaptation(model, float(np.median(model.surfaces()["medial"].point_data["thickness"])))
     base = ph.truth.to_valve(lines[("anterior", "posterior")][0])
-    leaf, t = ph.truth.leaflets["anterior"], np.linspace(0.0, 1.0, 3000)
-    top = ph.truth.to_valve(leaf.atrial(leaf.band_start(t), t))
+    top = ph.truth.to_valve(band["base"])
     dz = base[:, 2] - top[cKDTree(top[:, :2]).query(base[:, :2])[1], 2]
     step = np.diff(arclength(base))
     off = step[np.abs(dz[1:]) > 0.5].sum() / step.sum()
