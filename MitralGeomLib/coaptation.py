@@ -37,7 +37,9 @@ does not split the lines.
 "Coaptation <L1> - <L2> area (3D)" (the mean of the contact areas on both leaflets, and
 the band the lines are carried on over at the commissures),
 "... base line length", "... margin line length" (along the touching columns),
-"... leaflet distance (median)" (the gap the sides keep where they touch), "... height
+"... leaflet distance (median)" (the gap the sides keep where they touch), "... leaflet
+distance (min)" (how close the two come anywhere: for leaflets that do not touch within the
+tolerance, an open or partly open valve, the pair's only row), "... height
 (min|mean|max)" and its 10th-90th percentiles, the height being SlicerHeart's: from points
 evenly spaced along the base line the distance to the closest point of the margin line.
 Where a third leaflet meets a pair (the centre of a three-leaflet valve) the two part side
@@ -675,6 +677,16 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
             "gap": float(np.median([f[3] for f in found]))}
 
 
+def closest_distance(first: dict, second: dict, candidates: int = 256) -> float:
+    """Closest distance (mm) between two leaflets' sides, ``first`` and ``second`` as
+    `coaptation_pair` prepared them (their closed solids and locators): the first's
+    vertices nearest the second's (by its points' KD-tree) against its triangles."""
+    _, tree, _ = second["locator"]
+    points = first["solid"].points
+    near = np.argsort(tree.query(points)[0])[:candidates]
+    return float(second["locator"][0].query(points[near]).distance.min())
+
+
 def _despiked(points: np.ndarray, width: int = 9) -> np.ndarray:
     """Points along a line with single-column spikes removed: each coordinate the median
     over ``width`` neighbouring points. The notch is the deepest of them: one column whose
@@ -712,11 +724,13 @@ def coaptation_measurements(surfaces: dict, grids: dict, pairs, tolerance_mm: fl
         # a third leaflet meets the pair where the first leaflet has another neighbour
         centre = sum(n1 in p for p in pairs) > 1
         got = coaptation_pair(leaves[n1], leaves[n2], tolerance_mm, centre)
+        pre = f"Coaptation {n1} - {n2}"
+        # how close the two come: with no contact the only row, saying how far apart
+        out[f"{pre} leaflet distance (min)"] = closest_distance(leaves[n1], leaves[n2])
         if got is None:
             continue
         if lines is not None:
             lines[(n1, n2)] = (got["base"], got["margin"], got["notch"])
-        pre = f"Coaptation {n1} - {n2}"
         out[f"{pre} area (3D)"] = got["area"]
         # the lines run along touching columns; where the contact breaks off, so do they
         out[f"{pre} base line length"] = sum(polyline_length(b, closed=False) for b in got["base_runs"])

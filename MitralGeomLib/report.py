@@ -383,6 +383,13 @@ def write_report(model, directory) -> list[Path]:
                  "leaflet shows no indentations")
         notes.append(f"Carpentier scallops A1-A3 / P1-P3 are split {where}; each point takes the scallop of where "
                      "its column leaves the annulus.")
+    for key, gap in meas.items():
+        pre = key[:-len(" leaflet distance (min)")]
+        if key.endswith(" leaflet distance (min)") and f"{pre} area (3D)" not in meas:
+            notes.append(f"{pre[len('Coaptation '):]}: the leaflets do not touch. They come {gap:.2f} mm close at "
+                         f"the closest, more than the contact tolerance ({meas['Coaptation contact tolerance']:.2f} "
+                         "mm), so no coaptation is reported: an open or partly open valve, or a segmentation that "
+                         "leaves a gap between touching leaflets (then close it).")
     notes = "".join(f"<p>{html.escape(n)}</p>" for n in notes)
     warnings = "".join(f"<li>{html.escape(w)}</li>" for w in model.warnings)
     if warnings:

@@ -262,7 +262,9 @@ def leaflet_coaptation(model, thickness_mm: float) -> tuple[dict, dict]:
     model resolves but the image did not resolve as an opening (a segmentation leaves one
     between touching leaflets, the leaflet as imaged being that thick): when over that
     closure the sides keep a median gap above half the model's tolerance (contact within
-    the tolerance would keep less), they are taken to touch within one thickness. The
+    the tolerance would keep less), they are taken to touch within one thickness; not
+    where they come nowhere within the model's own tolerance (they stand apart: an open or
+    partly open valve; the pair's row "... leaflet distance (min)" says how far). The
     table says which tolerance was used, and per pair the median gap the sides keep where
     they touch.
     """
@@ -283,9 +285,11 @@ def leaflet_coaptation(model, thickness_mm: float) -> tuple[dict, dict]:
         got = coaptation_measurements(sides, grids, _neighbours(charts), tol, got_lines, cache)
         found.append((tol, got, got_lines))
     gaps = [v for k, v in found[-1][1].items() if k.endswith("leaflet distance (median)")]
-    # (and when the model's own tolerance finds no contact at all)
-    pick = len(found) - 1 if len(found) > 1 and gaps and (np.median(gaps) > 0.5 * tolerances[0]
-                                                           or not found[0][1]) else 0
+    # Leaflets that nowhere come within the model's own tolerance do not touch (an open or
+    # partly open valve): taking them to touch within a thickness would report a
+    # coaptation where the leaflets stand apart
+    touching = any(k.endswith("area (3D)") for k in found[0][1])
+    pick = len(found) - 1 if touching and len(found) > 1 and gaps and np.median(gaps) > 0.5 * tolerances[0] else 0
     tol, coapt, lines = found[pick]
     if coapt:
         coapt["Coaptation contact tolerance"] = tol

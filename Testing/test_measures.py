@@ -753,6 +753,37 @@ def test_closed_family_analysed_coaptation_and_tenting(shape):
     # contact within the model's own error: the sides it finds touching are that close
     p95 = max(q["reconstruction_p95_mm"] for q in model.quality.values())
     assert got["Coaptation contact tolerance"] < 0.5 and got[f"{pre} leaflet distance (median)"] < p95
+    assert got[f"{pre} leaflet distance (min)"] <= got[f"{pre} leaflet distance (median)"]
+
+
+@pytest.mark.parametrize("shape", ["partly_open", "open"])
+def test_leaflets_standing_apart_report_no_coaptation(shape, tmp_path):
+    """Closed-valve phantoms whose leaflets stand apart (closure 0.5 and 0: at least 0.75 /
+    1.5 mm between them, more than a third of their thickness): no coaptation is reported,
+    and the pair's closest distance is, against the phantom's own leaflets' (measured
+    -0.05 mm on both). Before, leaflets that came within a leaflet thickness but nowhere
+    within the model's own tolerance were taken to touch within a thickness: the partly
+    open valve reported 27 mm^2 of coaptation, 1.9 mm high on average, where the truth has
+    none."""
+    from MitralGeomLib.closest import SurfaceLocator
+    from MitralGeomLib.report import write_report
+
+    ph = make_closed_phantom(FAMILY[shape], n_s=60, n_t=120, n_cap=8)
+    assert not len(ph.truth.contact_columns("anterior", "posterior", 1.0))
+    model = mg.analyze(ph.leaflets, CHART)
+    got = model.measurements()
+    pre = "Coaptation anterior - posterior"
+    closest = SurfaceLocator(ph.leaflets["posterior"]).query(ph.leaflets["anterior"].points).distance.min()
+    assert closest == pytest.approx(2 * (1 - FAMILY[shape].closure) * FAMILY[shape].open_gap_mm, abs=0.01)
+    print(f"\n{shape}: closest {got[f'{pre} leaflet distance (min)']:.3f} / {closest:.3f} mm")
+    assert {k for k in got if k.startswith("Coaptation")} == {"Coaptation contact tolerance",
+                                                              f"{pre} leaflet distance (min)"}
+    assert abs(got[f"{pre} leaflet distance (min)"] - closest) < 0.1
+    assert got[f"{pre} leaflet distance (min)"] > got["Coaptation contact tolerance"]
+    if shape == "partly_open":
+        write_report(model, tmp_path)
+        page = (tmp_path / "report.html").read_text(encoding="utf-8")
+        assert "anterior - posterior: the leaflets do not touch. They come 0." in page
 
 
 def test_three_leaflet_phantom_analysed_tenting():
@@ -982,7 +1013,7 @@ def test_mvtool_sample_every_quantity_physiological():
         **{f"{pre} height ({pc}th percentile)": (0, 15) for pc in (10, 25, 50, 75, 90)},
         f"{pre} base line length": (20, 100), f"{pre} margin line length": (20, 100),
         f"{pre} area (3D)": (1, 1000), "Coaptation contact tolerance": (0.1, 3),
-        f"{pre} leaflet distance (median)": (0, 3),
+        f"{pre} leaflet distance (median)": (0, 3), f"{pre} leaflet distance (min)": (0, 3),
         **{f"Scallop {s} area (3D)": (20, 1500) for s in ("A1", "A2", "A3", "P1", "P2", "P3")},
         **{f"Scallop {s} thickness (mean)": (0.5, 4.0) for s in ("A1", "A2", "A3", "P1", "P2", "P3")},
         **{f"{k}-X distance (3D)": (5, 40) for k in HALVES},
@@ -997,7 +1028,8 @@ def test_mvtool_sample_every_quantity_physiological():
     # kept apart where they touch by less than the tolerance used
     assert got[f"{pre} base line length"] > 0.6 * got["AL-PM distance"], (got[f"{pre} base line length"],
                                                                          got["AL-PM distance"])
-    assert got[f"{pre} leaflet distance (median)"] < got["Coaptation contact tolerance"]
+    assert got[f"{pre} leaflet distance (min)"] <= got[f"{pre} leaflet distance (median)"] < \
+        got["Coaptation contact tolerance"]
     assert got[f"{pre} height (min)"] <= got[f"{pre} height (mean)"] <= got[f"{pre} height (max)"]
 
 
