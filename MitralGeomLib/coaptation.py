@@ -371,7 +371,7 @@ def _across(pts: np.ndarray, gap: np.ndarray, k: int, j: int, u: np.ndarray) -> 
     return float(np.linalg.norm(g - (g @ u) * u)) > max(up, 0.0)
 
 
-def _contact_columns(leaf: dict, other, tolerance_mm: float):
+def _contact_columns(leaf: dict, other, tolerance_mm: float, anchor_mm: float | None = None):
     """The contact of one leaflet with its neighbour, column by column over its side
     facing the neighbour: per touching column (index, base point, margin point, the gap
     its sides keep there); and the contact area (mm*mm) between base and margin.
@@ -384,6 +384,8 @@ def _contact_columns(leaf: dict, other, tolerance_mm: float):
     column also its direction at the base (towards the free edge), whether, half a
     thickness above the base, the gap grows faster across the column than up it
     (`_across`: parting side by side), and whether its contact reaches the free edge's rim.
+    With ``anchor_mm`` only runs of touching rows that come within it somewhere count (see
+    `coaptation_pair`).
     """
     rows, cols = leaf["grid"]
     solid = leaf["solid"]
@@ -393,6 +395,8 @@ def _contact_columns(leaf: dict, other, tolerance_mm: float):
     # far enough for the gaps over the contact and above it (`_parting`)
     reach = 2.5 * max(float(np.median(thick)), tolerance_mm)
     cache = leaf.setdefault("gaps", {})
+    # the side facing the neighbour: the one touching it more (where they touch closely)
+    closest = tolerance_mm if anchor_mm is None else anchor_mm
     best = None
     for k, side in enumerate(("atrial", "ventricular")):
         key = (id(other), side, reach)
@@ -400,7 +404,7 @@ def _contact_columns(leaf: dict, other, tolerance_mm: float):
             sel = slice(k * n, (k + 1) * n)
             cache[key] = _gaps(solid.points[sel], normals[sel], other, reach)
         g, plain = cache[key]
-        if best is None or (g <= tolerance_mm).sum() > (best[1] <= tolerance_mm).sum():
+        if best is None or (g <= closest).sum() > (best[1] <= closest).sum():
             best = (leaf["surfaces"][side], g, plain)
     m, gap, plain = best
     pts = m.points.reshape(rows, cols, 3)
@@ -420,19 +424,22 @@ def _contact_columns(leaf: dict, other, tolerance_mm: float):
         ell = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(col, axis=0), axis=1))]
         # runs of touching rows along the column, joined across breaks shorter than the
         # leaflet thickness (leaflets cannot part and meet again within their thickness:
-        # such a break is the model's error); the longest
+        # such a break is the model's error); the longest of those that run down to within
+        # two thicknesses of the free edge, as coaptation does (a contact ending higher up
+        # is the leaflets meeting near the annulus at a commissure), and that come within
+        # the anchor somewhere
         cut = np.flatnonzero((np.diff(idx) > 1) & (np.diff(ell[idx]) > thick[idx[1:], j]))
-        run = max(np.split(idx, cut + 1), key=lambda r: ell[r[-1]] - ell[r[0]])
+        runs = [r for r in np.split(idx, cut + 1) if ell[-1] - ell[r[-1]] <= 2.0 * float(thick[r[-1], j])
+                and (anchor_mm is None or gap[r, j].min() <= anchor_mm)]
+        if not runs:
+            continue
+        run = max(runs, key=lambda r: ell[r[-1]] - ell[r[0]])
         k0, k1 = int(run[0]), int(run[-1])
         # The chart stops a rim band short of the free edge, where the model's sides run
         # straight on to the rim: a contact that reaches the chart's last row runs on to
         # the free edge.
         at_rim = has_rim and k1 >= rows - 2
         if k1 == k0 and not at_rim:
-            continue
-        # Coaptation runs down to the free edge: a contact ending more than two
-        # thicknesses above it is not (the leaflets meeting near the annulus at a commissure)
-        if ell[-1] - ell[k1] > 2.0 * float(thick[k1, j]):
             continue
         start = _parting(ell, plain[:, j], k0, k1, tolerance_mm, 0.5 * float(thick[k0, j]))
         p, stop = col[k1], ell[k1]
@@ -592,7 +599,8 @@ def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, rim: np.nda
     return base, margin, carried, tuple(ends)
 
 
-def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool = False) -> dict | None:
+def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool = False,
+                    anchor_mm: float | None = None) -> dict | None:
     """Coaptation of two neighbouring leaflets modelled over charts, or None without contact.
 
     Parameters
@@ -608,6 +616,11 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
         Whether a third leaflet meets the pair at one end of their contact (the centre of
         a three-leaflet valve): the base line stops where the contact's side runs down
         the band there (`_off_the_side`).
+    anchor_mm : float, optional
+        A tighter distance a column's contact must come within somewhere (the model's own
+        tolerance, when ``tolerance_mm`` is widened to a leaflet thickness for a
+        segmentation's slit): the wider tolerance then extends contacts, but finds none
+        where the leaflets nowhere come that close (a coaptation gap).
 
     Returns
     -------
@@ -631,8 +644,8 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
             leaf["locator"] = (SurfaceLocator(solid), cKDTree(solid.points), solid.face_normals())
             leaf["rim"] = _free_edge_rim(leaf["surfaces"], leaf["grid"])
 
-    one = _contact_columns(first, second["locator"], tolerance_mm)
-    two = _contact_columns(second, first["locator"], tolerance_mm)
+    one = _contact_columns(first, second["locator"], tolerance_mm, anchor_mm)
+    two = _contact_columns(second, first["locator"], tolerance_mm, anchor_mm)
     if one is None or two is None:
         return None
     found, area = one
@@ -707,13 +720,14 @@ def _densify(curve: np.ndarray, step: float) -> np.ndarray:
 
 
 def coaptation_measurements(surfaces: dict, grids: dict, pairs, tolerance_mm: float, lines: dict | None = None,
-                            cache: dict | None = None) -> dict:
+                            cache: dict | None = None, anchor_mm: float | None = None) -> dict:
     """SlicerHeart's coaptation metrics for each leaflet pair (mm, mm*mm), see the module
     docstring; ``surfaces`` / ``grids`` per leaflet name as `coaptation_pair` takes them.
     ``lines``, when given, receives {(L1, L2): (base line, margin line, notch)} ((K, 3)
     mm; the notch: `coaptation_pair`'s).
     ``cache``: a dict kept between calls on the same surfaces (with other tolerances):
-    the leaflets' solids, locators, free-edge rims and gaps are found once."""
+    the leaflets' solids, locators, free-edge rims and gaps are found once.
+    ``anchor_mm``: see `coaptation_pair`."""
     out = {}
     leaves = cache if cache is not None else {}
     for n1, n2 in pairs:
@@ -723,7 +737,7 @@ def coaptation_measurements(surfaces: dict, grids: dict, pairs, tolerance_mm: fl
             leaves.setdefault(name, {"surfaces": surfaces[name], "grid": grids[name]})
         # a third leaflet meets the pair where the first leaflet has another neighbour
         centre = sum(n1 in p for p in pairs) > 1
-        got = coaptation_pair(leaves[n1], leaves[n2], tolerance_mm, centre)
+        got = coaptation_pair(leaves[n1], leaves[n2], tolerance_mm, centre, anchor_mm)
         pre = f"Coaptation {n1} - {n2}"
         # how close the two come: with no contact the only row, saying how far apart
         out[f"{pre} leaflet distance (min)"] = closest_distance(leaves[n1], leaves[n2])

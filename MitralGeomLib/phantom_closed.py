@@ -99,6 +99,11 @@ class ClosedValveShape:
     open_gap_mm, open_edge_mm : float
         Retreat of a leaflet at the top of its band and the extra retreat at its free edge
         when closure = 0.
+    central_gap_mm : float
+        A central coaptation gap (two leaflets; as in functional regurgitation): the bands
+        stand this much further apart over the middle half of each leaflet's chart t,
+        parallel (the same gap top to bottom); none over the commissural fifths, and the
+        gap opens smoothly between.
     thickness_mm, thickness_edge_mm, thickness_belly_mm : float
         Thickness T(s, t) = thickness_mm + thickness_edge_mm s + thickness_belly_mm sin(pi t),
         measured along the mid-sheet normal; thickness_edge_mm >= 0 (thicker at the free
@@ -123,6 +128,7 @@ class ClosedValveShape:
     closure: float = 1.0
     open_gap_mm: float = 0.75
     open_edge_mm: float = 3.0
+    central_gap_mm: float = 0.0
     thickness_mm: float = 0.7
     thickness_edge_mm: float = 0.35
     thickness_belly_mm: float = 0.15
@@ -171,6 +177,9 @@ class ClosedValveShape:
         need(0.0 <= self.asymmetry < 0.5, f"asymmetry must lie in [0, 0.5), got {self.asymmetry}.")
         need(self.saddle_height_mm >= 0, f"saddle_height_mm must be >= 0, got {self.saddle_height_mm}.")
         need(0.0 <= self.closure <= 1.0, f"closure must lie in [0, 1] (1 closed, 0 open), got {self.closure}.")
+        need(self.central_gap_mm >= 0 and (self.central_gap_mm == 0 or self.n_leaflets == 2),
+             f"central_gap_mm must be >= 0, and is for two leaflets only; got {self.central_gap_mm} with "
+             f"{self.n_leaflets} leaflets.")
         need(self.thickness_mm > 0 and self.thickness_edge_mm >= 0
              and self.thickness_mm - abs(self.thickness_belly_mm) > 0.05,
              "the thickness must stay positive and grow towards the free edge: thickness_mm > 0, "
@@ -319,6 +328,12 @@ class _LeafletGeometry:
         ztop = -sh.coaptation_depth_mm * taper + self.z_comm[end] * (1.0 - taper)
         return B, n, H, ztop
 
+    def central_retreat(self, t):
+        """Each leaflet's share (mm) of the central coaptation gap at chart t: half the
+        gap over the middle half of t, none within a fifth of either commissure."""
+        x = np.clip((0.3 - np.abs(np.asarray(t, float) - 0.5)) / 0.05, 0.0, 1.0)
+        return 0.5 * self.shape.central_gap_mm * x * x * (3.0 - 2.0 * x)
+
     def _profile(self, t):
         B, n, H, ztop = self.band_frame(t)
         A = self.shape.ring(self.phi(t))
@@ -346,17 +361,18 @@ class _LeafletGeometry:
         # (in units of the central band height), so its bend is the same along the band
         v = (s - sb) / (1.0 - sb)
         depth = H * v / sh.coaptation_height_mm
-        D = 0.5 * T + self.g0 + self.g1 * depth * depth
+        g0 = self.g0 + self.central_retreat(t)
+        D = 0.5 * T + g0 + self.g1 * depth * depth
         band = B + D[:, None] * n + (ztop - H * v)[:, None] * _Z
         # body: in elevation a quadratic Bezier from the band's top (vertical there) to the
         # annulus point (sloping down-inwards from it), with the billow on top; in plan the
         # straight way to the annulus point, bowed away from the contact curve where that
         # way runs along it (near the commissures) so the body keeps clear of the neighbour
         w = 1.0 - s / sb
-        P0 = B + (0.5 * T0 + self.g0)[:, None] * n
+        P0 = B + (0.5 * T0 + g0)[:, None] * n
         toward = Axy - P0
         h = 0.5 * (np.linalg.norm(toward, axis=1) - np.einsum("ij,ij->i", toward, n))
-        xy = (B + (0.5 * T + self.g0 + h * w * w * (1.0 - w))[:, None] * n + (w * w)[:, None] * toward)
+        xy = (B + (0.5 * T + g0 + h * w * w * (1.0 - w))[:, None] * n + (w * w)[:, None] * toward)
         billow = sh.billow_mm * np.sin(np.pi * t)  # none at the short commissural edges
         z = ztop + 2 * w * (1 - w) * vc + w * w * dz + billow * 6.75 * w * w * (1 - w)
         body = xy + z[:, None] * _Z
@@ -516,8 +532,10 @@ class LeafletTruth:
 
     def coaptation_height(self, t) -> np.ndarray:
         """Height (mm) over which this leaflet touches a neighbour at chart t: the band
-        height when closure = 1, else 0."""
-        return self.band_height(t) * (1.0 if self.closure >= 1.0 else 0.0)
+        height when closure = 1 and no central gap parts the bands there, else 0."""
+        t = np.atleast_1d(np.asarray(t, float))
+        touching = (self.closure >= 1.0) & (self._geom.central_retreat(t) == 0.0)
+        return self.band_height(t) * touching
 
     def annulus_arc(self, n: int = 200) -> np.ndarray:
         """The s = 0 curve, (n, 3), ordered from the t = 0 commissure to the t = 1 one."""

@@ -262,9 +262,11 @@ def leaflet_coaptation(model, thickness_mm: float) -> tuple[dict, dict]:
     model resolves but the image did not resolve as an opening (a segmentation leaves one
     between touching leaflets, the leaflet as imaged being that thick): when over that
     closure the sides keep a median gap above half the model's tolerance (contact within
-    the tolerance would keep less), they are taken to touch within one thickness; not
-    where they come nowhere within the model's own tolerance (they stand apart: an open or
-    partly open valve; the pair's row "... leaflet distance (min)" says how far). The
+    the tolerance would keep less), they are taken to touch within one thickness, but only
+    along columns that come within the model's own tolerance somewhere: that bridges a
+    slit but not a coaptation gap, and leaflets that stand apart everywhere (an open or
+    partly open valve) do not touch (the pair's row "... leaflet distance (min)" says how
+    far apart they come). The
     table says which tolerance was used, and per pair the median gap the sides keep where
     they touch.
     """
@@ -282,14 +284,14 @@ def leaflet_coaptation(model, thickness_mm: float) -> tuple[dict, dict]:
     found, cache = [], {}
     for tol in tolerances:
         got_lines = {}
-        got = coaptation_measurements(sides, grids, _neighbours(charts), tol, got_lines, cache)
+        # Only columns that come within the model's own tolerance somewhere touch: where the
+        # leaflets nowhere come that close (a central coaptation gap, an open or partly
+        # open valve) the thickness would bridge a real gap
+        got = coaptation_measurements(sides, grids, _neighbours(charts), tol, got_lines, cache,
+                                      anchor_mm=tolerances[0] if tol > tolerances[0] else None)
         found.append((tol, got, got_lines))
     gaps = [v for k, v in found[-1][1].items() if k.endswith("leaflet distance (median)")]
-    # Leaflets that nowhere come within the model's own tolerance do not touch (an open or
-    # partly open valve): taking them to touch within a thickness would report a
-    # coaptation where the leaflets stand apart
-    touching = any(k.endswith("area (3D)") for k in found[0][1])
-    pick = len(found) - 1 if touching and len(found) > 1 and gaps and np.median(gaps) > 0.5 * tolerances[0] else 0
+    pick = len(found) - 1 if len(found) > 1 and gaps and np.median(gaps) > 0.5 * tolerances[0] else 0
     tol, coapt, lines = found[pick]
     if coapt:
         coapt["Coaptation contact tolerance"] = tol

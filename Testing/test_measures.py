@@ -786,6 +786,50 @@ def test_leaflets_standing_apart_report_no_coaptation(shape, tmp_path):
         assert "anterior - posterior: the leaflets do not touch. They come 0." in page
 
 
+def test_a_central_coaptation_gap_is_not_bridged():
+    """The default closed phantom with a central coaptation gap: the bands 0.6 mm apart
+    over the middle half (between a third of a thickness, the model's contact tolerance,
+    and a thickness), touching over the commissural fifths. Where the leaflets touch
+    within the model's tolerance somewhere along a column, a thickness bridges a
+    segmentation's slit (the 3-D TEE sample's end-on free edges); a gap they nowhere close
+    is no contact. Before, the whole line was taken to touch within a thickness: 78.6
+    mm^2 of coaptation and a 27.8 mm base line, as on the closed valve. Measured: the base
+    line along the commissural stretches only, 7.6 mm of the 9.2 mm where the construction's
+    bands come within the model's tolerance; the area 12.0 mm^2 against 8.1 (there the
+    sides keep a median 0.21 mm apart, which picks the one-thickness contact)."""
+    from dataclasses import replace
+
+    from MitralGeomLib.coaptation import contact_tolerance
+    from MitralGeomLib.valve_measures import leaflet_coaptation
+
+    shape = replace(FAMILY["default"], central_gap_mm=0.6)
+    ph = make_closed_phantom(shape, n_s=60, n_t=120, n_cap=8)
+    tr = ph.truth
+    gap_t = np.linspace(0.3, 0.7, 200)  # the gap's full width, from the construction
+    assert np.all(tr.coaptation_height("anterior", gap_t) == 0)
+    model = mg.analyze(ph.leaflets, CHART)
+    got = model.measurements()
+    pre = "Coaptation anterior - posterior"
+    thickness = float(np.median(model.surfaces()["medial"].point_data["thickness"]))
+    _, lines = leaflet_coaptation(model, thickness)
+    base = lines[("anterior", "posterior")][0]
+    # where along the construction's contact curve each base point lies (chart t of the
+    # nearest band-top point)
+    t = np.linspace(0.0, 1.0, 4001)
+    top = tr.leaflets["anterior"].atrial(tr.leaflets["anterior"].band_start(t), t)
+    at = t[cKDTree(top).query(base)[1]]
+    p95 = max(q["reconstruction_p95_mm"] for q in model.quality.values())
+    touching = tr.contact_columns("anterior", "posterior", contact_tolerance(thickness, p95))
+    band = _band_truth(tr.leaflets["anterior"], t=touching[touching < 0.5])
+    print(f"\ncentral gap: base line {got[f'{pre} base line length']:.2f} mm (touching within the model's "
+          f"tolerance: {2 * band['base line length']:.2f}), area {got[f'{pre} area (3D)']:.1f} mm^2 "
+          f"({2 * band['area (3D)']:.1f})")
+    assert not np.any((at > 0.3) & (at < 0.7)), "the base line bridges the central gap"
+    assert 0.5 < got[f"{pre} base line length"] / (2 * band["base line length"]) < 1.0
+    # the closed valve's is 77 mm^2
+    assert got[f"{pre} area (3D)"] < 2.0 * (2 * band["area (3D)"])
+
+
 def test_three_leaflet_phantom_analysed_tenting():
     """The three-leaflet closed phantom analysed leaflet by leaflet (default settings):
     tenting and billow volumes, per leaflet too, and the billow height against the
@@ -1008,7 +1052,8 @@ def test_mvtool_sample_every_quantity_physiological():
         "Leaflet length (A2) - anterior": (15, 40), "Leaflet length (P2) - posterior": (8, 30),
         # The segmentation leaves 1-2.5 mm of background between the leaflets' free edges
         # over half the coaptation line (they meet end-on): within twice the model's p95
-        # error they touch along 18 mm of it, within one leaflet thickness along all of it.
+        # error they touch along 18 mm of it; within one leaflet thickness, from where they
+        # come within the model's tolerance, along 36 of the 40 mm it did without that.
         **{f"{pre} height ({s})": (0, 15) for s in ("min", "mean", "max")},
         **{f"{pre} height ({pc}th percentile)": (0, 15) for pc in (10, 25, 50, 75, 90)},
         f"{pre} base line length": (20, 100), f"{pre} margin line length": (20, 100),

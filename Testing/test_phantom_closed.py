@@ -142,6 +142,22 @@ def test_neighbours_touch_when_closed_and_part_when_open(coarse):
     assert np.all(gaps(coarse["open"]) > 1.0)
 
 
+def test_a_central_gap_parts_the_bands_over_the_middle():
+    """central_gap_mm: the bands that far apart over the middle half of t, touching within
+    a fifth of either commissure; no coaptation height in the gap; refused with three
+    leaflets."""
+    ph = make_closed_phantom(replace(FAMILY["default"], central_gap_mm=0.6), **COARSE)
+    ant, post = ph.truth.leaflets["anterior"], ph.truth.leaflets["posterior"]
+    for t, want in ((np.linspace(0.3, 0.7, 9), 0.6), (np.linspace(0.02, 0.18, 9), 0.0)):
+        s = ant.band_start(t)[None, :] + np.linspace(0.1, 0.9, 5)[:, None] * (1 - ant.band_start(t)[None, :])
+        d = signed_distance(ph.leaflets["posterior"], ant.atrial(s, np.broadcast_to(t, s.shape)).reshape(-1, 3))
+        assert np.allclose(d, want, atol=0.02), (want, d.min(), d.max())
+    assert np.all(ant.coaptation_height(np.linspace(0.3, 0.7, 9)) == 0)
+    assert np.allclose(post.coaptation_height(np.r_[0.0, 0.1, 0.9]), post.band_height(np.r_[0.0, 0.1, 0.9]))
+    with pytest.raises(InputError, match="central_gap_mm"):
+        replace(FAMILY["three_leaflet"], central_gap_mm=0.6).validate()
+
+
 def test_coaptation_band_is_shared_and_tapers(fine):
     ph = fine["default"]
     ant, post = (ph.truth.leaflets[n] for n in ("anterior", "posterior"))
