@@ -395,8 +395,8 @@ def _contact_columns(leaf: dict, other, tolerance_mm: float, anchor_mm: float | 
     # far enough for the gaps over the contact and above it (`_parting`)
     reach = 2.5 * max(float(np.median(thick)), tolerance_mm)
     cache = leaf.setdefault("gaps", {})
-    # the side facing the neighbour: the one touching it more (where they touch closely)
-    closest = tolerance_mm if anchor_mm is None else anchor_mm
+    # the side facing the neighbour: the one touching it more (within the anchor, if given)
+    close_mm = tolerance_mm if anchor_mm is None else anchor_mm
     best = None
     for k, side in enumerate(("atrial", "ventricular")):
         key = (id(other), side, reach)
@@ -404,7 +404,7 @@ def _contact_columns(leaf: dict, other, tolerance_mm: float, anchor_mm: float | 
             sel = slice(k * n, (k + 1) * n)
             cache[key] = _gaps(solid.points[sel], normals[sel], other, reach)
         g, plain = cache[key]
-        if best is None or (g <= closest).sum() > (best[1] <= closest).sum():
+        if best is None or (g <= close_mm).sum() > (best[1] <= close_mm).sum():
             best = (leaf["surfaces"][side], g, plain)
     m, gap, plain = best
     pts = m.points.reshape(rows, cols, 3)
@@ -694,10 +694,10 @@ def closest_distance(first: dict, second: dict, candidates: int = 256) -> float:
     """Closest distance (mm) between two leaflets' sides, ``first`` and ``second`` as
     `coaptation_pair` prepared them (their closed solids and locators): the first's
     vertices nearest the second's (by its points' KD-tree) against its triangles."""
-    _, tree, _ = second["locator"]
+    locator, tree, _ = second["locator"]
     points = first["solid"].points
     near = np.argsort(tree.query(points)[0])[:candidates]
-    return float(second["locator"][0].query(points[near]).distance.min())
+    return float(locator.query(points[near]).distance.min())
 
 
 def _despiked(points: np.ndarray, width: int = 9) -> np.ndarray:
