@@ -51,6 +51,8 @@ are not on the base line either (`_off_the_side`; the margin keeps them).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -60,6 +62,18 @@ from .measures import best_fit_plane, minimal_surface, polyline_length, resample
 
 #: Coaptation height percentiles, SlicerHeart's.
 PERCENTILES = (10, 25, 50, 75, 90)
+
+
+class CoaptationLines(NamedTuple):
+    """A leaflet pair's coaptation lines ((K, 3) mm, `coaptation_pair`): base and margin
+    line (their runs joined), the notch points, and the runs themselves (lists of (K, 3);
+    the lines break where the contact does)."""
+
+    base: np.ndarray
+    margin: np.ndarray
+    notch: np.ndarray
+    base_runs: list
+    margin_runs: list
 
 
 def _plane_axes(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -723,7 +737,7 @@ def coaptation_measurements(surfaces: dict, grids: dict, pairs, tolerance_mm: fl
                             cache: dict | None = None, anchor_mm: float | None = None) -> dict:
     """SlicerHeart's coaptation metrics for each leaflet pair (mm, mm*mm), see the module
     docstring; ``surfaces`` / ``grids`` per leaflet name as `coaptation_pair` takes them.
-    ``lines``, when given, receives {(L1, L2): (base line, margin line, notch)} ((K, 3)
+    ``lines``, when given, receives {(L1, L2): `CoaptationLines`} ((K, 3)
     mm; the notch: `coaptation_pair`'s).
     ``cache``: a dict kept between calls on the same surfaces (with other tolerances):
     the leaflets' solids, locators, free-edge rims and gaps are found once.
@@ -744,7 +758,8 @@ def coaptation_measurements(surfaces: dict, grids: dict, pairs, tolerance_mm: fl
         if got is None:
             continue
         if lines is not None:
-            lines[(n1, n2)] = (got["base"], got["margin"], got["notch"])
+            lines[(n1, n2)] = CoaptationLines(got["base"], got["margin"], got["notch"], got["base_runs"],
+                                              got["margin_runs"])
         out[f"{pre} area (3D)"] = got["area"]
         # the lines run along touching columns; where the contact breaks off, so do they
         out[f"{pre} base line length"] = sum(polyline_length(b, closed=False) for b in got["base_runs"])

@@ -223,6 +223,74 @@ def scallop_figure(plt, model, directory: Path) -> Path | None:
     return save_figure(fig, directory / "scallops.png")
 
 
+def coaptation_figure(plt, model, directory: Path) -> Path | None:
+    """Two leaflets given apart (`valve_measures.leaflet_coaptation`): seen from the atrium
+    and from the side (along the valve frame's y), the leaflets, the annulus and the
+    coaptation's base and margin lines with the notch the tenting height is measured at;
+    where the leaflets do not touch, their closest approach. None for other valves."""
+    from matplotlib.collections import PolyCollection
+    from scipy.spatial import cKDTree
+
+    from .leaflets import ChartLeaflet
+    from .valve_measures import leaflet_coaptation, ring_frame_landmarks
+
+    names = list(model.leaflets)
+    ring, frame, _ = ring_frame_landmarks(model)
+    if len(names) != 2 or ring is None or frame is None or \
+            not all(isinstance(leaf, ChartLeaflet) for leaf in model.leaflets.values()):
+        return None
+    surf = model.surfaces()
+    coapt, lines = leaflet_coaptation(model, float(np.median(surf["medial"].point_data["thickness"])))
+    centre = np.asarray(ring, float).mean(axis=0)
+    local = lambda p: (np.asarray(p, float) - centre) @ frame  # noqa: E731  (x, y, z in the valve frame)
+    fig, (plan, side) = plt.subplots(1, 2, figsize=(12, 5.5), constrained_layout=True)
+    for name, grey in zip(names, ("0.78", "0.6"), strict=True):
+        m = surf[f"{name}/atrial"]
+        plan.add_collection(PolyCollection(local(m.points)[:, :2][m.faces], facecolors=grey, edgecolors="none",
+                                           label=f"{name} (atrial side)"))
+        edge = local(model.leaflets[name].free_edge_curve)
+        side.plot(edge[:, 0], edge[:, 2], "-", color=grey, lw=1.5, label=f"{name} free edge")
+    r = local(np.vstack([ring, ring[:1]]))
+    plan.plot(r[:, 0], r[:, 1], "k-", lw=1.2, label="annulus")
+    side.plot(r[:, 0], r[:, 2], "k.", ms=2, label="annulus")
+    pre = f"Coaptation {names[0]} - {names[1]}"
+    if tuple(names) in lines:
+        got = lines[tuple(names)]
+        notch = local(got.notch)
+        for ax, j in ((plan, 1), (side, 2)):
+            # each run on its own: the lines break where the contact does
+            for runs, style, label in ((got.base_runs, "r-", "coaptation base line"),
+                                       (got.margin_runs, "b-", "coaptation margin line")):
+                for k, run in enumerate(runs):
+                    run = local(run)
+                    ax.plot(run[:, 0], run[:, j], style, lw=1.5, label=None if k else label)
+        if len(notch):
+            deep = notch[np.argmin(notch[:, 2])]
+            for ax, j in ((plan, 1), (side, 2)):
+                ax.plot(deep[0], deep[j], "kv", ms=7, label="notch (tenting height)")
+        title = (f"coaptation: base line {coapt[f'{pre} base line length']:.1f} mm "
+                 f"({coapt[f'{pre} base line extrapolated length']:.1f} carried on to the commissures), "
+                 f"mean height {coapt[f'{pre} height (mean)']:.2f} mm, area {coapt[f'{pre} area (3D)']:.1f} mm^2")
+    else:
+        sides = [np.vstack([surf[f"{n}/atrial"].points, surf[f"{n}/ventricular"].points]) for n in names]
+        d, i = cKDTree(sides[1]).query(sides[0])
+        k = int(np.argmin(d))
+        ends = local(np.stack([sides[0][k], sides[1][i[k]]]))
+        for ax, j in ((plan, 1), (side, 2)):
+            ax.plot(ends[:, 0], ends[:, j], "m-o", ms=4, label="closest approach")
+        title = (f"the leaflets do not touch: {coapt[f'{pre} leaflet distance (min)']:.2f} mm apart at the closest "
+                 f"(contact tolerance {coapt['Coaptation contact tolerance']:.2f} mm)")
+    plan.set_aspect("equal")
+    plan.autoscale_view()
+    plan.set(xlabel="valve frame x (mm)", ylabel="valve frame y (mm), anterior up", title="seen from the atrium")
+    side.set_aspect("equal")
+    side.set(xlabel="valve frame x (mm)", ylabel="valve frame z (mm), to the atrium", title="seen from the side (along y)")
+    plan.legend(loc="lower right", fontsize=7)
+    side.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
+    fig.suptitle(title)
+    return save_figure(fig, directory / "coaptation.png")
+
+
 def figures(model, directory) -> list[Path]:
     """Write the report's PNG figures; returns their paths."""
     plt = pyplot()
@@ -335,9 +403,9 @@ def figures(model, directory) -> list[Path]:
     ax.set_title("medial surface, thickness (valve frame)")
     # the colour range is in the file itself (Description), to be checked against the field
     out.append(save_figure(fig, directory / "thickness_3d.png"))
-    p = scallop_figure(plt, model, directory)
-    if p is not None:
-        out.append(p)
+    for p in (scallop_figure(plt, model, directory), coaptation_figure(plt, model, directory)):
+        if p is not None:
+            out.append(p)
     return out
 
 

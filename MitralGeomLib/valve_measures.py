@@ -148,7 +148,7 @@ def valve_measurements(model) -> dict:
             coapt, lines = leaflet_coaptation(model, float(np.median(t)))
         # the notch where the leaflets meet: the coaptation base lines where the leaflets
         # part over the crest (not where two part side by side where a third meets them)
-        notch = np.vstack([n for _, _, n in lines.values()]) if lines else None
+        notch = np.vstack([line.notch for line in lines.values()]) if lines else None
         tenting = tenting_measurements(ring, {n: s["atrial"] for n, s in per.items()}, frame, notch_points=notch)
         # Three leaflets: tenting and billow volumes and the billow height are reported
         # (within 1% / 0.005 mm on the three-leaflet phantom); the pairs' coaptation is
@@ -255,7 +255,7 @@ def scallop_split(model, surfaces: dict | None = None) -> tuple | None:
 def leaflet_coaptation(model, thickness_mm: float) -> tuple[dict, dict]:
     """The coaptation of each pair of neighbouring chart leaflets of ``model`` (its median
     thickness ``thickness_mm``): the table's rows (`coaptation.coaptation_measurements`,
-    with "Coaptation contact tolerance") and {(L1, L2): (base line, margin line, notch)}.
+    with "Coaptation contact tolerance") and {(L1, L2): `coaptation.CoaptationLines`}.
 
     Contact within the model's own error (`coaptation.contact_tolerance`). Where the
     leaflets come within one leaflet thickness of each other their sides may keep a gap the

@@ -294,7 +294,7 @@ def test_tenting_and_billow_against_the_flat_phantom():
     for name, leaf in tr.leaflets.items():
         sides[name], grids[name] = _truth_sides(leaf, 80, 100)
     coaptation_measurements(sides, grids, tr.neighbours, 0.05, lines)
-    notch = np.vstack([n for _, _, n in lines.values()])
+    notch = np.vstack([line.notch for line in lines.values()])
     got = tenting_measurements(tr.annulus_ring(720), ph.leaflets, tr.frame, notch_points=notch)
     want = {}
     for name, leaf in tr.leaflets.items():
@@ -781,12 +781,28 @@ def test_leaflets_standing_apart_report_no_coaptation(shape, tmp_path):
     assert abs(got[f"{pre} leaflet distance (min)"] - closest) < 0.1
     assert got[f"{pre} leaflet distance (min)"] > got["Coaptation contact tolerance"]
     if shape == "partly_open":
-        write_report(model, tmp_path)
+        files = write_report(model, tmp_path)
         page = (tmp_path / "report.html").read_text(encoding="utf-8")
         assert "anterior - posterior: the leaflets do not touch. They come 0." in page
+        # the coaptation figure says so and shows where they come closest
+        facts = _figure_facts(tmp_path / "coaptation.png")
+        assert tmp_path / "coaptation.png" in files
+        assert facts["title"].startswith(f"the leaflets do not touch: {got[f'{pre} leaflet distance (min)']:.2f} mm")
+        assert all("closest approach" in p["legend"] and "coaptation base line" not in p["legend"]
+                   for p in facts["panels"])
 
 
-def test_a_central_coaptation_gap_is_not_bridged():
+def _figure_facts(path):
+    """The facts a report figure carries in its PNG (`report.figure_facts`)."""
+    from PIL import Image
+
+    from MitralGeomLib.report import FACTS_KEY
+
+    with Image.open(path) as image:
+        return json.loads(image.info[FACTS_KEY])
+
+
+def test_a_central_coaptation_gap_is_not_bridged(tmp_path):
     """The default closed phantom with a central coaptation gap: the bands 0.6 mm apart
     over the middle half (between a third of a thickness, the model's contact tolerance,
     and a thickness), touching over the commissural fifths. Where the leaflets touch
@@ -828,6 +844,15 @@ def test_a_central_coaptation_gap_is_not_bridged():
     assert 0.5 < got[f"{pre} base line length"] / (2 * band["base line length"]) < 1.0
     # the closed valve's is 77 mm^2
     assert got[f"{pre} area (3D)"] < 2.0 * (2 * band["area (3D)"])
+    # the report's coaptation figure: the line in its two runs, one legend entry each
+    from MitralGeomLib.report import coaptation_figure, pyplot
+
+    facts = _figure_facts(coaptation_figure(pyplot(), model, tmp_path))
+    assert f"base line {got[f'{pre} base line length']:.1f} mm" in facts["title"]
+    plan = facts["panels"][0]
+    assert plan["title"] == "seen from the atrium" and plan["xlabel"] == "valve frame x (mm)"
+    assert plan["legend"].count("coaptation base line") == 1 and "notch (tenting height)" in plan["legend"]
+    assert len(lines[("anterior", "posterior")].base_runs) == 2
 
 
 def test_three_leaflet_phantom_analysed_tenting():
@@ -1016,7 +1041,7 @@ def test_every_metric_has_a_unit_and_the_report_shows_scallops(closed_valve, tmp
     assert model.units("Annulus bending angle (A-P)") == "deg" and model.units("Tenting volume") == "mm*mm*mm"
     assert unit_of("Scallop P2 area (3D)") == "mm*mm" and unit_of("Coaptation a - b height (min)") == "mm"
     files = write_report(model, tmp_path)
-    assert (tmp_path / "scallops.png") in files
+    assert (tmp_path / "scallops.png") in files and (tmp_path / "coaptation.png") in files
     assert "thirds of the angle" in (tmp_path / "report.html").read_text(encoding="utf-8")
     # the scallop array on the medial surfaces reaches Slicer as point data
     surf = add_scallop_arrays(model, model.surfaces())
