@@ -262,13 +262,13 @@ def leaflet_coaptation(model, thickness_mm: float) -> tuple[dict, dict]:
     model resolves but the image did not resolve as an opening (a segmentation leaves one
     between touching leaflets, the leaflet as imaged being that thick): when over that
     closure the sides keep a median gap above half the model's tolerance (contact within
-    the tolerance would keep less), they are taken to touch within one thickness, but only
-    along columns that come within the model's own tolerance somewhere: that bridges a
-    slit but not a coaptation gap, and leaflets that stand apart everywhere (an open or
-    partly open valve) do not touch (the pair's row "... leaflet distance (min)" says how
-    far apart they come). The
-    table says which tolerance was used, and per pair the median gap the sides keep where
-    they touch.
+    the tolerance would keep less) and within the tolerance they only graze (touching over
+    less than half a thickness on average), they are taken to touch within one thickness,
+    but only along columns that come within the model's own tolerance somewhere: that
+    bridges a slit but not a coaptation gap, and leaflets that stand apart everywhere (an
+    open or partly open valve) do not touch (the pair's row "... leaflet distance (min)"
+    says how far apart they come). The table says which tolerance was used, and per pair
+    the median gap the sides keep where they touch.
     """
     from .coaptation import coaptation_measurements, contact_grid, contact_tolerance
 
@@ -291,7 +291,14 @@ def leaflet_coaptation(model, thickness_mm: float) -> tuple[dict, dict]:
                                       anchor_mm=tolerances[0] if tol > tolerances[0] else None)
         found.append((tol, got, got_lines))
     gaps = [v for k, v in found[-1][1].items() if k.endswith("leaflet distance (median)")]
-    pick = len(found) - 1 if len(found) > 1 and gaps and np.median(gaps) > 0.5 * tolerances[0] else 0
+    # A slit: within a thickness the sides keep a gap, and within the model's tolerance they
+    # only graze (touching over less than half a thickness on average, area / base line),
+    # where coapting leaflets press together over millimetres
+    own = found[0][1]
+    grazes = [own[k] / max(own[k.replace("area (3D)", "base line length")], 1e-9) < 0.5 * thickness_mm
+              for k in own if k.endswith("area (3D)")]
+    pick = len(found) - 1 if len(found) > 1 and gaps and np.median(gaps) > 0.5 * tolerances[0] and \
+        grazes and all(grazes) else 0
     tol, coapt, lines = found[pick]
     if coapt:
         coapt["Coaptation contact tolerance"] = tol

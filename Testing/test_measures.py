@@ -809,10 +809,13 @@ def test_a_central_coaptation_gap_is_not_bridged(tmp_path):
     within the model's tolerance somewhere along a column, a thickness bridges a
     segmentation's slit (the 3-D TEE sample's end-on free edges); a gap they nowhere close
     is no contact. Before, the whole line was taken to touch within a thickness: 78.6
-    mm^2 of coaptation and a 27.8 mm base line, as on the closed valve. Measured: the base
-    line along the commissural stretches only, 7.6 mm of the 9.2 mm where the construction's
-    bands come within the model's tolerance; the area 12.0 mm^2 against 8.1 (there the
-    sides keep a median 0.21 mm apart, which picks the one-thickness contact)."""
+    mm^2 of coaptation and a 27.8 mm base line, as on the closed valve. The contact found
+    presses together over a millimetre on average, no slit's graze: the model's own
+    tolerance is used (within a thickness the area was 12.0 mm^2, the lowest height 0.94
+    mm). Measured: the base line along the commissural stretches only, 7.5 mm of the 9.2
+    mm where the construction's bands come within the model's tolerance (too short to be
+    carried on to the commissures, `coaptation._to_commissures`), the area 9.4 mm^2
+    against 8.1, the lowest height 0.57 mm against 0.50."""
     from dataclasses import replace
 
     from MitralGeomLib.coaptation import contact_tolerance
@@ -841,9 +844,10 @@ def test_a_central_coaptation_gap_is_not_bridged(tmp_path):
           f"tolerance: {2 * band['base line length']:.2f}), area {got[f'{pre} area (3D)']:.1f} mm^2 "
           f"({2 * band['area (3D)']:.1f})")
     assert not np.any((at > 0.3) & (at < 0.7)), "the base line bridges the central gap"
-    assert 0.5 < got[f"{pre} base line length"] / (2 * band["base line length"]) < 1.0
-    # the closed valve's is 77 mm^2
-    assert got[f"{pre} area (3D)"] < 2.0 * (2 * band["area (3D)"])
+    assert 0.75 < got[f"{pre} base line length"] / (2 * band["base line length"]) < 1.0
+    assert got["Coaptation contact tolerance"] == pytest.approx(contact_tolerance(thickness, p95))
+    assert got[f"{pre} area (3D)"] / (2 * band["area (3D)"]) < 1.25
+    assert abs(got[f"{pre} height (min)"] - band["heights"].min()) < 0.1
     # the report's coaptation figure: the line in its two runs, one legend entry each
     from MitralGeomLib.report import coaptation_figure, pyplot
 
