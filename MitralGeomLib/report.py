@@ -452,8 +452,8 @@ def write_report(model, directory) -> list[Path]:
         notes.append(f"Carpentier scallops A1-A3 / P1-P3 are split {where}; each point takes the scallop of where "
                      "its column leaves the annulus.")
     for key, gap in meas.items():
-        pre = key[:-len(" leaflet distance (min)")]
-        if key.endswith(" leaflet distance (min)") and f"{pre} area (3D)" not in meas:
+        pre = key.removesuffix(" leaflet distance (min)")
+        if pre != key and f"{pre} area (3D)" not in meas:
             notes.append(f"{pre[len('Coaptation '):]}: the leaflets do not touch. They come {gap:.2f} mm close at "
                          f"the closest, more than the contact tolerance ({meas['Coaptation contact tolerance']:.2f} "
                          "mm), so no coaptation is reported: an open or partly open valve, or a segmentation that "

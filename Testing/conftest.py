@@ -6,6 +6,20 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def read_png(path):
+    """(facts, PNG text, RGB pixels as floats) of a report figure (`report.figure_facts`)."""
+    import json
+
+    from PIL import Image
+
+    from MitralGeomLib.report import FACTS_KEY
+
+    with Image.open(path) as image:
+        info = dict(image.info)
+        pixels = np.asarray(image.convert("RGB"), float)
+    return json.loads(info[FACTS_KEY]), info, pixels
+
+
 @pytest.fixture(scope="session")
 def phantom():
     import MitralGeomLib as mg

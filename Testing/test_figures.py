@@ -2,27 +2,19 @@
 against the field it plots, its units and titles (the facts `report.save_figure` writes in
 the file's metadata), its panels and its pixels (a picture in every panel, not a blank)."""
 
-import json
 import re
 
 import numpy as np
 import pytest
+from conftest import read_png
 
 import MitralGeomLib as mg
 from MitralGeomLib.phantom import PhantomShape
-from MitralGeomLib.report import FACTS_KEY, SCALLOP_COLOURS, figures, pyplot, save_figure
+from MitralGeomLib.report import SCALLOP_COLOURS, figures, pyplot, save_figure
 
 PIL = pytest.importorskip("PIL.Image")
 
 SCALLOP_NAMES = ["A1", "A2", "A3", "P1", "P2", "P3"]
-
-
-def read_png(path):
-    """(facts, PNG text, RGB pixels as floats) of a figure."""
-    with PIL.open(path) as image:
-        info = dict(image.info)
-        pixels = np.asarray(image.convert("RGB"), float)
-    return json.loads(info[FACTS_KEY]), info, pixels
 
 
 def colour_ranges(info):

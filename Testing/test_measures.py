@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import read_png
 from scipy.integrate import quad
 from scipy.spatial import cKDTree
 
@@ -785,21 +786,11 @@ def test_leaflets_standing_apart_report_no_coaptation(shape, tmp_path):
         page = (tmp_path / "report.html").read_text(encoding="utf-8")
         assert "anterior - posterior: the leaflets do not touch. They come 0." in page
         # the coaptation figure says so and shows where they come closest
-        facts = _figure_facts(tmp_path / "coaptation.png")
+        facts = read_png(tmp_path / "coaptation.png")[0]
         assert tmp_path / "coaptation.png" in files
         assert facts["title"].startswith(f"the leaflets do not touch: {got[f'{pre} leaflet distance (min)']:.2f} mm")
         assert all("closest approach" in p["legend"] and "coaptation base line" not in p["legend"]
                    for p in facts["panels"])
-
-
-def _figure_facts(path):
-    """The facts a report figure carries in its PNG (`report.figure_facts`)."""
-    from PIL import Image
-
-    from MitralGeomLib.report import FACTS_KEY
-
-    with Image.open(path) as image:
-        return json.loads(image.info[FACTS_KEY])
 
 
 def test_a_central_coaptation_gap_is_not_bridged(tmp_path):
@@ -851,7 +842,7 @@ def test_a_central_coaptation_gap_is_not_bridged(tmp_path):
     # the report's coaptation figure: the line in its two runs, one legend entry each
     from MitralGeomLib.report import coaptation_figure, pyplot
 
-    facts = _figure_facts(coaptation_figure(pyplot(), model, tmp_path))
+    facts = read_png(coaptation_figure(pyplot(), model, tmp_path))[0]
     assert f"base line {got[f'{pre} base line length']:.1f} mm" in facts["title"]
     plan = facts["panels"][0]
     assert plan["title"] == "seen from the atrium" and plan["xlabel"] == "valve frame x (mm)"
