@@ -13,9 +13,11 @@ Results of one analysed valve go into one subject-hierarchy folder: model nodes 
 superquadric band, atrial, ventricular and medial surfaces with their point scalars),
 closed-curve markups for the annulus and the free edge, a point list of the annulus
 landmarks (A, P, AL, PM), a Metric/Value/Unit measurement table, a superquadric parameter
-table, a power-spectrum plot, and line glyphs of a fibre field when the model has one
-(`fibres_to_scene`). Running again with the same folder name updates those
-nodes in place.
+table, a power-spectrum plot, line glyphs of a fibre field when the model has one
+(`fibres_to_scene`), and for two leaflets that touch the coaptation's base and margin lines
+(model nodes of line cells, one polyline per run: the lines break where the contact does).
+Running again with the same folder name updates those nodes in place (and empties the
+coaptation lines when the new model has none).
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ ROLES = {
     "measurements": "measurements", "parameters": "superquadric parameters",
     "spectrum_table": "power spectrum table", "spectrum_chart": "power spectrum",
     "landmarks": "annulus landmarks", "fibres": "fibre directions",
+    "coaptation_base": "coaptation base line", "coaptation_margin": "coaptation margin line",
 }
 
 
@@ -357,6 +360,7 @@ def model_to_scene(scene, model, folder_name: str = "Mitral valve", level=None) 
     nodes["measurements"] = update_table_node(
         _child_node_by_name(scene, sh, folder, "vtkMRMLTableNode", ROLES["measurements"]),
         {"Metric": [r[0] for r in rows], "Value": [r[1] for r in rows], "Unit": [r[2] for r in rows]})
+    nodes.update(_coaptation_to_scene(scene, sh, folder, model))
     params = sq.parameters()
     keys = ["a1", "a2", "a3", "e1", "e2", "theta", "x0", "y0", "z0"]
     nodes["parameters"] = update_table_node(
@@ -388,6 +392,37 @@ def model_to_scene(scene, model, folder_name: str = "Mitral valve", level=None) 
     return nodes
 
 
+def _coaptation_to_scene(scene, sh, folder, model) -> dict:
+    """The coaptation's base and margin lines (`valve_measures.coaptation_lines`) as model
+    nodes of polylines, red and blue; an earlier run's nodes emptied where there are none."""
+    from .valve_measures import coaptation_lines
+
+    lines = coaptation_lines(model)
+    out = {}
+    for role, field, colour in (("coaptation_base", "base_runs", (1.0, 0.0, 0.0)),
+                                ("coaptation_margin", "margin_runs", (0.0, 0.3, 1.0))):
+        runs = [run for got in lines.values() for run in getattr(got, field)]
+        if runs:
+            node = _child_node_by_name(scene, sh, folder, "vtkMRMLModelNode", ROLES[role])
+            out[role] = update_glyph_node(node, polyline_glyphs(runs), colour=colour)
+        else:
+            node = _find_child_node(sh, folder, "vtkMRMLModelNode", ROLES[role])
+            if node is not None:
+                update_glyph_node(node, polyline_glyphs([]), colour=colour)
+    return out
+
+
+def polyline_glyphs(runs: list) -> LineGlyphs:
+    """Polylines ((K, 3) LPS each) as line segments: each run's consecutive points joined,
+    none across runs."""
+    runs = [np.asarray(r, float).reshape(-1, 3) for r in runs]
+    starts = np.cumsum([0] + [len(r) for r in runs])
+    segments = [np.stack([np.arange(a, b - 1), np.arange(a + 1, b)], 1) for a, b in zip(starts[:-1], starts[1:],
+                                                                                         strict=True) if b - a > 1]
+    return LineGlyphs(np.vstack(runs) if runs else np.zeros((0, 3)),
+                      np.vstack(segments) if segments else np.zeros((0, 2), int), {})
+
+
 @dataclass
 class LineGlyphs:
     """Line segments (LPS, mm): points (2K, 3), lines (K, 2) point indices, point_data."""
@@ -417,8 +452,9 @@ def fibre_glyphs(medial: Mesh, name: str = "fibre", length_mm: float | None = No
     return LineGlyphs(pts, np.stack([np.arange(len(idx)), np.arange(len(idx)) + len(idx)], 1), data)
 
 
-def update_glyph_node(node, glyphs: LineGlyphs, scalar: str | None = None):
-    """Put line glyphs (`fibre_glyphs`, LPS) into a model node (RAS) as line cells."""
+def update_glyph_node(node, glyphs: LineGlyphs, scalar: str | None = None, colour=(1.0, 1.0, 1.0)):
+    """Put line glyphs (`fibre_glyphs`, LPS) into a model node (RAS) as line cells, coloured
+    by point data ``scalar`` when given, else ``colour`` (RGB in 0-1)."""
     import vtk
     from vtk.util import numpy_support
 
@@ -446,7 +482,7 @@ def update_glyph_node(node, glyphs: LineGlyphs, scalar: str | None = None):
         display.SetScalarVisibility(True)
         display.SetAndObserveColorNodeID("vtkMRMLColorTableNodeFileColdToHotRainbow.txt")
     else:
-        display.SetColor(1.0, 1.0, 1.0)
+        display.SetColor(*colour)
     return node
 
 

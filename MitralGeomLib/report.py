@@ -240,6 +240,7 @@ def coaptation_figure(plt, model, directory: Path) -> Path | None:
             not all(isinstance(leaf, ChartLeaflet) for leaf in model.leaflets.values()):
         return None
     surf = model.surfaces()
+    # the table's own (`valve_measures.coaptation_lines`), found once per model
     coapt, lines = leaflet_coaptation(model, float(np.median(surf["medial"].point_data["thickness"])))
     centre = np.asarray(ring, float).mean(axis=0)
     local = lambda p: (np.asarray(p, float) - centre) @ frame  # noqa: E731  (x, y, z in the valve frame)

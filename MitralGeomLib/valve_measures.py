@@ -252,10 +252,25 @@ def scallop_split(model, surfaces: dict | None = None) -> tuple | None:
     return ((found[0] if found[0] is not None else found[1]), found[1]), "indentations"
 
 
+def coaptation_lines(model) -> dict:
+    """{(L1, L2): `coaptation.CoaptationLines`} of a valve given as two chart leaflets, the
+    lines its table's coaptation rows come from (`leaflet_coaptation` at the median
+    thickness of its medial surface); {} for other valves and leaflets that do not touch."""
+    from .leaflets import ChartLeaflet
+
+    charts = [leaf for leaf in model.leaflets.values() if isinstance(leaf, ChartLeaflet)]
+    if len(charts) != 2 or len(model.leaflets) != 2 or model.annulus_ring() is None:
+        return {}
+    thickness = float(np.median(model.surfaces()["medial"].point_data["thickness"]))
+    return leaflet_coaptation(model, thickness)[1]
+
+
 def leaflet_coaptation(model, thickness_mm: float) -> tuple[dict, dict]:
     """The coaptation of each pair of neighbouring chart leaflets of ``model`` (its median
     thickness ``thickness_mm``): the table's rows (`coaptation.coaptation_measurements`,
     with "Coaptation contact tolerance") and {(L1, L2): `coaptation.CoaptationLines`}.
+    Found once per model and thickness (the table, the report's figure and the scene ask
+    for the same).
 
     Contact within the model's own error (`coaptation.contact_tolerance`). Where the
     leaflets come within one leaflet thickness of each other their sides may keep a gap the
@@ -270,6 +285,15 @@ def leaflet_coaptation(model, thickness_mm: float) -> tuple[dict, dict]:
     says how far apart they come). The table says which tolerance was used, and per pair
     the median gap the sides keep where they touch.
     """
+    memo = model.__dict__.setdefault("_coaptation", {})
+    key = float(thickness_mm)
+    if key not in memo:
+        memo[key] = _leaflet_coaptation(model, key)
+    coapt, lines = memo[key]
+    return dict(coapt), dict(lines)
+
+
+def _leaflet_coaptation(model, thickness_mm: float) -> tuple[dict, dict]:
     from .coaptation import coaptation_measurements, contact_grid, contact_tolerance
 
     charts = model.leaflets

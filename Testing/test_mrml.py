@@ -261,3 +261,31 @@ def test_fibre_field_shown_as_glyphs_and_read_from_a_model_node(scene):
     # updated in place at another level
     again = mrml.model_to_scene(scene, m, "Fibre valve", level=0.99)
     assert again["fibres"] is nodes["fibres"]
+
+
+def test_coaptation_lines_shown_and_emptied_when_gone(scene):
+    """Two leaflets that touch: the coaptation's base and margin lines as model nodes of
+    polylines (LPS -> RAS), run by run as the table's lines; a model of leaflets that stand
+    apart, written into the same folder, empties them rather than leaving the old lines."""
+    from MitralGeomLib import mrml
+    from MitralGeomLib.phantom_closed import closed_phantom_family, make_closed_phantom
+    from MitralGeomLib.valve_measures import coaptation_lines
+
+    family = dict(closed_phantom_family())
+    settings = mg.Settings(leaflet_model="chart")
+    model = mg.analyze(make_closed_phantom(family["default"]).leaflets, settings)
+    nodes = mrml.model_to_scene(scene, model, "Closed valve")
+    lines = coaptation_lines(model)[("anterior", "posterior")]
+    for role, runs, colour in (("coaptation_base", lines.base_runs, (1.0, 0.0, 0.0)),
+                               ("coaptation_margin", lines.margin_runs, (0.0, 0.3, 1.0))):
+        poly = nodes[role].GetPolyData()
+        got = slicer.util.arrayFromModelPoints(nodes[role]) * [-1, -1, 1]
+        assert np.allclose(got, np.vstack(runs))
+        assert poly.GetNumberOfLines() == sum(len(r) - 1 for r in runs)
+        assert np.allclose(nodes[role].GetDisplayNode().GetColor(), colour)
+    assert nodes["coaptation_base"].GetName() == "coaptation base line"
+    apart = mg.analyze(make_closed_phantom(family["partly_open"]).leaflets, settings)
+    again = mrml.model_to_scene(scene, apart, "Closed valve")
+    assert "coaptation_base" not in again and "coaptation_margin" not in again
+    for role in ("coaptation_base", "coaptation_margin"):
+        assert nodes[role].GetPolyData().GetNumberOfPoints() == 0
