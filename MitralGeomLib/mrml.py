@@ -393,11 +393,11 @@ def model_to_scene(scene, model, folder_name: str = "Mitral valve", level=None) 
 
 
 def _coaptation_to_scene(scene, sh, folder, model) -> dict:
-    """The coaptation's base and margin lines (`valve_measures.coaptation_lines`) as model
+    """The coaptation's base and margin lines (`valve_measures.valve_coaptation`) as model
     nodes of polylines, red and blue; an earlier run's nodes emptied where there are none."""
-    from .valve_measures import coaptation_lines
+    from .valve_measures import valve_coaptation
 
-    lines = coaptation_lines(model)
+    _, lines = valve_coaptation(model)
     out = {}
     for role, field, colour in (("coaptation_base", "base_runs", (1.0, 0.0, 0.0)),
                                 ("coaptation_margin", "margin_runs", (0.0, 0.3, 1.0))):
@@ -425,7 +425,7 @@ def polyline_glyphs(runs: list) -> LineGlyphs:
 
 @dataclass
 class LineGlyphs:
-    """Line segments (LPS, mm): points (2K, 3), lines (K, 2) point indices, point_data."""
+    """Line segments (LPS, mm): points (N, 3), lines (K, 2) point indices, point_data."""
 
     points: np.ndarray
     lines: np.ndarray

@@ -224,24 +224,21 @@ def scallop_figure(plt, model, directory: Path) -> Path | None:
 
 
 def coaptation_figure(plt, model, directory: Path) -> Path | None:
-    """Two leaflets given apart (`valve_measures.leaflet_coaptation`): seen from the atrium
+    """Two leaflets given apart (`valve_measures.valve_coaptation`): seen from the atrium
     and from the side (along the valve frame's y), the leaflets, the annulus and the
     coaptation's base and margin lines with the notch the tenting height is measured at;
     where the leaflets do not touch, their closest approach. None for other valves."""
     from matplotlib.collections import PolyCollection
     from scipy.spatial import cKDTree
 
-    from .leaflets import ChartLeaflet
-    from .valve_measures import leaflet_coaptation, ring_frame_landmarks
+    from .valve_measures import ring_frame_landmarks, valve_coaptation
 
     names = list(model.leaflets)
     ring, frame, _ = ring_frame_landmarks(model)
-    if len(names) != 2 or ring is None or frame is None or \
-            not all(isinstance(leaf, ChartLeaflet) for leaf in model.leaflets.values()):
+    coapt, lines = valve_coaptation(model)  # the table's own, found once per model
+    if not coapt or frame is None:
         return None
     surf = model.surfaces()
-    # the table's own (`valve_measures.coaptation_lines`), found once per model
-    coapt, lines = leaflet_coaptation(model, float(np.median(surf["medial"].point_data["thickness"])))
     centre = np.asarray(ring, float).mean(axis=0)
     local = lambda p: (np.asarray(p, float) - centre) @ frame  # noqa: E731  (x, y, z in the valve frame)
     fig, (plan, side) = plt.subplots(1, 2, figsize=(12, 5.5), constrained_layout=True)

@@ -139,13 +139,9 @@ def valve_measurements(model) -> dict:
 
     # --- closed valves: tenting, billow, coaptation
     if len(leaves) > 1 and ring is not None:
-        charts = {n: l for n, l in leaves.items() if isinstance(l, ChartLeaflet)}
-        lines = {}
-        coapt = {}
         # (three or more leaflets: neither the pairs' coaptation nor the tenting height it
         # gives the notch for is reported, see below; so it is not computed)
-        if len(charts) == len(leaves) == 2:
-            coapt, lines = leaflet_coaptation(model, float(np.median(t)))
+        coapt, lines = valve_coaptation(model, float(np.median(t)))
         # the notch where the leaflets meet: the coaptation base lines where the leaflets
         # part over the crest (not where two part side by side where a third meets them)
         notch = np.vstack([line.notch for line in lines.values()]) if lines else None
@@ -252,17 +248,20 @@ def scallop_split(model, surfaces: dict | None = None) -> tuple | None:
     return ((found[0] if found[0] is not None else found[1]), found[1]), "indentations"
 
 
-def coaptation_lines(model) -> dict:
-    """{(L1, L2): `coaptation.CoaptationLines`} of a valve given as two chart leaflets, the
-    lines its table's coaptation rows come from (`leaflet_coaptation` at the median
-    thickness of its medial surface); {} for other valves and leaflets that do not touch."""
+def valve_coaptation(model, thickness_mm: float | None = None) -> tuple[dict, dict]:
+    """The table's coaptation rows and {(L1, L2): `coaptation.CoaptationLines`} of a valve
+    given as two chart leaflets with an annulus ring (`leaflet_coaptation` at
+    ``thickness_mm``, default the median thickness of its medial surface); ({}, {}) for
+    other valves. No lines where the leaflets do not touch."""
     from .leaflets import ChartLeaflet
 
-    charts = [leaf for leaf in model.leaflets.values() if isinstance(leaf, ChartLeaflet)]
-    if len(charts) != 2 or len(model.leaflets) != 2 or model.annulus_ring() is None:
-        return {}
-    thickness = float(np.median(model.surfaces()["medial"].point_data["thickness"]))
-    return leaflet_coaptation(model, thickness)[1]
+    leaves = model.leaflets
+    if len(leaves) != 2 or not all(isinstance(leaf, ChartLeaflet) for leaf in leaves.values()) or \
+            ring_frame_landmarks(model)[0] is None:
+        return {}, {}
+    if thickness_mm is None:
+        thickness_mm = float(np.median(model.surfaces()["medial"].point_data["thickness"]))
+    return leaflet_coaptation(model, thickness_mm)
 
 
 def leaflet_coaptation(model, thickness_mm: float) -> tuple[dict, dict]:

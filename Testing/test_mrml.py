@@ -269,13 +269,13 @@ def test_coaptation_lines_shown_and_emptied_when_gone(scene):
     apart, written into the same folder, empties them rather than leaving the old lines."""
     from MitralGeomLib import mrml
     from MitralGeomLib.phantom_closed import closed_phantom_family, make_closed_phantom
-    from MitralGeomLib.valve_measures import coaptation_lines
+    from MitralGeomLib.valve_measures import valve_coaptation
 
     family = dict(closed_phantom_family())
     settings = mg.Settings(leaflet_model="chart")
     model = mg.analyze(make_closed_phantom(family["default"]).leaflets, settings)
     nodes = mrml.model_to_scene(scene, model, "Closed valve")
-    lines = coaptation_lines(model)[("anterior", "posterior")]
+    lines = valve_coaptation(model)[1][("anterior", "posterior")]
     for role, runs, colour in (("coaptation_base", lines.base_runs, (1.0, 0.0, 0.0)),
                                ("coaptation_margin", lines.margin_runs, (0.0, 0.3, 1.0))):
         poly = nodes[role].GetPolyData()
