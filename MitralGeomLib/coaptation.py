@@ -704,14 +704,21 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
             "gap": float(np.median([f[3] for f in found]))}
 
 
-def closest_distance(first: dict, second: dict, candidates: int = 256) -> float:
+def closest_distance(first: dict, second: dict, candidates: int = 256, near_mm: float = 5.0) -> float:
     """Closest distance (mm) between two leaflets' sides, ``first`` and ``second`` as
     `coaptation_pair` prepared them (their closed solids and locators): the first's
-    vertices nearest the second's (by its points' KD-tree) against its triangles."""
-    locator, tree, _ = second["locator"]
-    points = first["solid"].points
-    near = np.argsort(tree.query(points)[0])[:candidates]
-    return float(locator.query(points[near]).distance.min())
+    vertices nearest the second's (by its points' KD-tree, searched within ``near_mm``
+    first: far points make an unbounded search slow) against its triangles. Kept in
+    ``first`` (it does not depend on a tolerance)."""
+    memo = first.setdefault("closest", {})
+    if id(second) not in memo:
+        locator, tree, _ = second["locator"]
+        points = first["solid"].points
+        d = tree.query(points, distance_upper_bound=near_mm)[0]
+        if not np.isfinite(d).any():
+            d = tree.query(points)[0]
+        memo[id(second)] = float(locator.query(points[np.argsort(d)[:candidates]]).distance.min())
+    return memo[id(second)]
 
 
 def _despiked(points: np.ndarray, width: int = 9) -> np.ndarray:
