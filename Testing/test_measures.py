@@ -810,7 +810,7 @@ def test_a_central_coaptation_gap_is_not_bridged(tmp_path):
     from dataclasses import replace
 
     from MitralGeomLib.coaptation import contact_tolerance
-    from MitralGeomLib.valve_measures import leaflet_coaptation
+    from MitralGeomLib.valve_measures import valve_coaptation
 
     shape = replace(FAMILY["default"], central_gap_mm=0.6)
     ph = make_closed_phantom(shape, n_s=60, n_t=120, n_cap=8)
@@ -820,15 +820,15 @@ def test_a_central_coaptation_gap_is_not_bridged(tmp_path):
     model = mg.analyze(ph.leaflets, CHART)
     got = model.measurements()
     pre = "Coaptation anterior - posterior"
-    thickness = float(np.median(model.surfaces()["medial"].point_data["thickness"]))
-    _, lines = leaflet_coaptation(model, thickness)
-    base = lines[("anterior", "posterior")][0]
+    _, lines = valve_coaptation(model)
+    base = lines[("anterior", "posterior")].base
     # where along the construction's contact curve each base point lies (chart t of the
     # nearest band-top point)
     t = np.linspace(0.0, 1.0, 4001)
     top = tr.leaflets["anterior"].atrial(tr.leaflets["anterior"].band_start(t), t)
     at = t[cKDTree(top).query(base)[1]]
     p95 = max(q["reconstruction_p95_mm"] for q in model.quality.values())
+    thickness = float(np.median(model.surfaces()["medial"].point_data["thickness"]))
     touching = tr.contact_columns("anterior", "posterior", contact_tolerance(thickness, p95))
     band = _band_truth(tr.leaflets["anterior"], t=touching[touching < 0.5])
     print(f"\ncentral gap: base line {got[f'{pre} base line length']:.2f} mm (touching within the model's "
@@ -929,7 +929,7 @@ def test_label_map_route_tenting_and_billow_heights(shape):
     from MitralGeomLib import imaging
     from MitralGeomLib.leaflet_rims import arclength
     from MitralGeomLib.phantom_closed import closed_phantom_labelmap
-    from MitralGeomLib.valve_measures import leaflet_coaptation
+    from MitralGeomLib.valve_measures import valve_coaptation
 
     ph = make_closed_phantom(FAMILY[shape])
     image, labels = closed_phantom_labelmap(ph, spacing=0.5)
@@ -951,8 +951,8 @@ def test_label_map_route_tenting_and_billow_heights(shape):
     assert abs(got[f"{pre} base line length"] / band["base line length"] - 1) < 0.15
     # the base line against the band's top, height for height (along the valve axis, at
     # the band top's nearest point in plan): README's "good to about a millimetre locally"
-    _, lines = leaflet_coaptation(model, float(np.median(model.surfaces()["medial"].point_data["thickness"])))
-    base = ph.truth.to_valve(lines[("anterior", "posterior")][0])
+    _, lines = valve_coaptation(model)
+    base = ph.truth.to_valve(lines[("anterior", "posterior")].base)
     top = ph.truth.to_valve(band["base"])
     dz = base[:, 2] - top[cKDTree(top[:, :2]).query(base[:, :2])[1], 2]
     step = np.diff(arclength(base))
