@@ -594,7 +594,18 @@ def _fit_leaflet(name, sides: LeafletSides, arcs, axes: ValveAxes, settings,
         design = thickness_fitter.design
         trend = np.linalg.lstsq(design[~unpaired] * sw[:, None], log_across[~unpaired] * sw, rcond=None)[0]
         log_across[unpaired] = design[unpaired] @ trend
-    leaf.log_thickness = thickness_fitter.fit(log_across)
+    offsets_field = thickness_fitter.fit(log_across)
+    # A leaflet is no thinner than the distance from its atrial side to its ventricular
+    # side, which a thickness along any normal cannot undercut. By the commissural corners
+    # the modelled mid-sheet leans (its normal 7-17 deg off within 3 mm of a corner), and
+    # the offsets along it ran up to 0.1 mm thin there, 0.4 mm at the corner, where the
+    # side-to-side distance is good to 0.01 mm (clean closed phantoms: thickness RMS
+    # 0.010-0.027 -> 0.004-0.006 mm). Elsewhere that distance is the smaller (it picks the
+    # nearest bump of a rough side), so the two are compared as fitted fields, not sample
+    # by sample, which on noisy sides would keep every sample's upward scatter.
+    apart_field = thickness_fitter.fit(np.log(np.maximum(thick, 0.25 * median)))
+    leaf.log_thickness = thickness_fitter.fit(np.maximum(offsets_field.evaluate(s_, t_),
+                                                         apart_field.evaluate(s_, t_)))
     leaf.partition = sides
     leaf.report = {"orders": [int(K), int(L)], "thickness_orders": [int(k_t), int(l_t)], "samples": int(len(both_s)),
                    "chart_folded_fraction": folded,

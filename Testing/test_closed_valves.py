@@ -101,6 +101,27 @@ def test_closed_family_meshes(family):
             assert points > 5 and abs(off) < 0.2, (name, points, off)
 
 
+@pytest.mark.parametrize("family", ["default", "billowing"])
+def test_thickness_by_the_commissural_corners(family):
+    """The thickness field over the whole leaflet against the construction's, clean
+    phantoms, default settings. By the commissural corners the modelled mid-sheet leans,
+    and each side's offset along its normal came out short there: the field ran up to
+    0.25 / 0.22 mm thin at a corner (RMS 0.015 / 0.019 mm). The side-to-side distance
+    bounds it from below (`leaflets._fit_leaflet`): measured RMS 0.005 / 0.005 mm, from
+    -0.04 / -0.03 to +0.06 / +0.06 mm."""
+    ph = make_closed_phantom(FAMILY[family], n_s=60, n_t=120, n_cap=8)
+    model = mg.analyze(ph.leaflets, CHART)
+    errors = []
+    for name, leaf in model.leaflets.items():
+        tree, S, T = _truth_lookup(ph.truth.leaflets[name], 400)
+        medial = leaf.surfaces(None, 60, 180)["medial"]
+        j = tree.query(medial.points)[1]
+        errors.append(medial.point_data["thickness"] - ph.truth.leaflets[name].thickness(S[j], T[j]))
+    e = np.concatenate(errors)
+    print(f"\n{family}: thickness RMS {np.sqrt(np.mean(e ** 2)):.4f} mm, from {e.min():+.3f} to {e.max():+.3f} mm")
+    assert np.sqrt(np.mean(e ** 2)) < 0.008 and e.min() > -0.06 and e.max() < 0.08
+
+
 def test_mid_sheet_by_the_free_edge_is_unbiased():
     """The mid-sheet along the last twentieth of the chart towards the free edge, where an
     atrial point a band in from the rim can pair round the rounded edge with the tip:
