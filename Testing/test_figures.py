@@ -165,7 +165,8 @@ def test_thickness_map_spans_the_thickness(whole):
     t = thickness(sq, leaf.atrial, leaf.ventricular, e, w)
     assert c["cmap"] == "viridis" and c["unit"] == "mm" and c["quantity"] == "thickness"
     assert (c["vmin"], c["vmax"]) == pytest.approx((t.min(), t.max()), rel=0.02)
-    assert colour_ranges(info)["thickness"][:2] == pytest.approx((c["vmin"], c["vmax"]))
+    # the Description line carries six significant figures (`report.save_figure`)
+    assert colour_ranges(info)["thickness"][:2] == pytest.approx((c["vmin"], c["vmax"]), rel=1e-5)
     # the medial surface's own thickness has the same range
     med = model.surfaces()["medial"].point_data["thickness"]
     assert (c["vmin"], c["vmax"]) == pytest.approx((med.min(), med.max()), abs=0.03)
