@@ -441,8 +441,8 @@ def test_coaptation_on_exact_sides_in_a_chart_models_layout(shape):
     with them (measured: mean -0.16, 25th-90th percentiles and max -0.18 to -0.22 mm, the
     area -6.9%); within 0.25 mm and 8% here. A fit of that curvature (a quadratic in the
     square root) gets these sides within 0.06 mm, but on the ten analysed closed
-    phantoms, whose crest the model rounds, it puts the mean heights 0.05-0.22 mm high
-    (the straight fit: +0.01 to +0.13), so it is not used."""
+    phantoms, whose crest the model rounds, it puts the mean heights 0.04-0.21 mm high
+    (the straight fit: -0.02 to +0.12), so it is not used."""
     from MitralGeomLib.coaptation import contact_tolerance
 
     tr = make_closed_phantom(FAMILY[shape], n_s=60, n_t=120, n_cap=8).truth
