@@ -36,6 +36,25 @@ def clean_model():
     return ph, mg.analyze(ph.mesh)
 
 
+@pytest.fixture(scope="session")
+def clean_closed():
+    """``get(family)``: a clean closed phantom of that family (60 x 120 chart rows, 8 cap
+    segments) and its analysis leaflet by leaflet with default chart settings, made once
+    per session (shared by several suites; read-only)."""
+    import MitralGeomLib as mg
+    from MitralGeomLib.phantom_closed import closed_phantom_family, make_closed_phantom
+
+    made = {}
+
+    def get(family: str):
+        if family not in made:
+            ph = make_closed_phantom(dict(closed_phantom_family())[family], n_s=60, n_t=120, n_cap=8)
+            made[family] = (ph, mg.analyze(ph.leaflets, mg.Settings(leaflet_model="chart")))
+        return made[family]
+
+    return get
+
+
 
 def sphere_mesh(radius: float, resolution: int):
     """A clean, outward-oriented VTK sphere as a Mesh (a genus-0 surface for tests)."""

@@ -102,15 +102,14 @@ def test_closed_family_meshes(family):
 
 
 @pytest.mark.parametrize("family", ["default", "billowing"])
-def test_thickness_by_the_commissural_corners(family):
+def test_thickness_by_the_commissural_corners(family, clean_closed):
     """The thickness field over the whole leaflet against the construction's, clean
     phantoms, default settings. By the commissural corners the modelled mid-sheet leans,
     and each side's offset along its normal came out short there: the field ran up to
     0.25 / 0.22 mm thin at a corner (RMS 0.015 / 0.019 mm). The side-to-side distance
     bounds it from below (`leaflets._fit_leaflet`): measured RMS 0.005 / 0.005 mm, from
     -0.04 / -0.03 to +0.06 / +0.06 mm."""
-    ph = make_closed_phantom(FAMILY[family], n_s=60, n_t=120, n_cap=8)
-    model = mg.analyze(ph.leaflets, CHART)
+    ph, model = clean_closed(family)
     errors = []
     for name, leaf in model.leaflets.items():
         tree, S, T = _truth_lookup(ph.truth.leaflets[name], 400)
@@ -122,15 +121,14 @@ def test_thickness_by_the_commissural_corners(family):
     assert np.sqrt(np.mean(e ** 2)) < 0.008 and e.min() > -0.06 and e.max() < 0.08
 
 
-def test_mid_sheet_by_the_free_edge_is_unbiased():
+def test_mid_sheet_by_the_free_edge_is_unbiased(clean_closed):
     """The mid-sheet along the last twentieth of the chart towards the free edge, where an
     atrial point a band in from the rim can pair round the rounded edge with the tip:
     such pairs give no mid-sheet samples. Measured on the default closed phantom: the
     mid-sheet +0.001 / -0.001 mm off the construction's on average (p95 0.017 / 0.013),
     its normal at the chart's edge 1.3 deg off; with those pairs it was +0.030 / +0.020
     mm (p95 0.088 / 0.057) and 5.1 / 3.7 deg."""
-    ph = make_closed_phantom(FAMILY["default"], n_s=60, n_t=120, n_cap=8)
-    model = mg.analyze(ph.leaflets, CHART)
+    ph, model = clean_closed("default")
     s, t = np.meshgrid(np.linspace(0.95, 1.0, 11), np.linspace(0.15, 0.85, 141), indexing="ij")
     S, T = np.meshgrid(np.linspace(0.8, 1.0, 400), np.linspace(0.0, 1.0, 1500), indexing="ij")
     for name, leaf in model.leaflets.items():

@@ -1022,13 +1022,12 @@ def test_ring_height_and_volumes_at_fe_resolution(shape):
     _check_tenting_and_billow(model, model.measurements(), ph)
 
 
-def test_billowing_phantom_analysed_tenting_and_billow():
+def test_billowing_phantom_analysed_tenting_and_billow(clean_closed):
     """The billowing closed phantom (billow_mm = 5: the bodies bulge 5.6 mm above the annulus), default
     settings: billow height, tenting and billow volumes against the construction
     (`_check_tenting_and_billow`; measured: height within 0.005 mm, billow volume within
     0.3%, tenting +4.3%, the ring's height error 0.0003 mm)."""
-    ph = make_closed_phantom(FAMILY["billowing"], n_s=60, n_t=120, n_cap=8)
-    model = mg.analyze(ph.leaflets, CHART)
+    ph, model = clean_closed("billowing")
     got = model.measurements()
     _check_tenting_and_billow(model, got, ph)
     assert got["Billow height"] > 4.0
