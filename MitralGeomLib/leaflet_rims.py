@@ -86,11 +86,15 @@ def _edge_normals(sides: LeafletSides, loop: np.ndarray) -> np.ndarray:
         if not sel.any():
             return fallback
         centres, signed = centroids[sel], sign * cross[sel]
-        n = np.zeros((len(loop), 3))
-        for k, idx in enumerate(cKDTree(centres).query_ball_point(loop, 2.0 * width)):
-            if idx:
-                d2 = np.sum((centres[idx] - loop[k]) ** 2, axis=1)
-                n[k] = (np.exp(-0.5 * d2 / (0.5 * width) ** 2)[:, None] * signed[idx]).sum(axis=0)
+        # the (rim point, triangle) pairs within reach, a stretch of the rim at a time: a
+        # fine mesh has thousands of triangles by each rim point, too many for a loop over
+        # the points, and all 720 points' pairs at once would take 100 MB a side
+        tree, n = cKDTree(centres), np.zeros((len(loop), 3))
+        for part in np.array_split(np.arange(len(loop)), 8):
+            pairs = cKDTree(loop[part]).sparse_distance_matrix(tree, 2.0 * width, output_type="ndarray")
+            weight = np.exp(-0.5 * pairs["v"] ** 2 / (0.5 * width) ** 2)
+            for c in range(3):
+                n[part, c] = np.bincount(pairs["i"], weight * signed[pairs["j"], c], minlength=len(part))
         per_side.append(n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300))
     # each side alike: the nearer side's triangles must not outweigh the other's
     both = per_side[0] + per_side[1]
