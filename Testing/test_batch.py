@@ -8,6 +8,8 @@ from conftest import sphere_mesh
 import MitralGeomLib as mg
 from MitralGeomLib.cli import main
 
+BATCH_OPTIONS = ["--workers", "2", "-K", "6", "-L", "12"]
+
 
 @pytest.fixture(scope="module")
 def inputs(tmp_path_factory):
@@ -22,43 +24,60 @@ def inputs(tmp_path_factory):
     return paths
 
 
+@pytest.fixture(scope="module")
+def batch_run(inputs, tmp_path_factory):
+    """One batch over all the inputs on two local workers, shared by the tests that read its
+    results: (output folder, exit code, what it printed to stderr)."""
+    import contextlib
+    import io
+
+    out = tmp_path_factory.mktemp("batch")
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        code = main(["batch", *inputs, "--out", str(out), *BATCH_OPTIONS])
+    return out, code, err.getvalue()
+
+
 def read_summary(out):
     with open(out / "summary.csv") as fh:
         return list(csv.DictReader(fh))
 
 
-def test_batch_reports_failures_and_resumes(inputs, tmp_path, capsys):
-    out = tmp_path / "batch"
-    args = ["batch", *inputs, "--out", str(out), "--workers", "2", "-K", "6", "-L", "12"]
-    assert main(args) == 2  # some inputs failed
+def test_batch_reports_failures_and_resumes(inputs, batch_run, tmp_path):
+    out, code, err = batch_run
+    assert code == 2  # some inputs failed
     rows = read_summary(out)
     status = {r["input"].split("/")[-1]: r["status"] for r in rows}
     assert status == {"valve0.vtp": "ok", "valve1.vtp": "ok", "valve2.vtp": "ok", "blob.vtp": "failed",
                       "broken.vtp": "failed"}
     errors = {r["input"].split("/")[-1]: r["error"] for r in rows}
     assert "no hole" in errors["blob.vtp"] and "no triangles" in errors["broken.vtp"]
-    assert "failed: " in capsys.readouterr().err
-    # rerun: finished inputs are skipped, failed ones tried again
-    assert main(args) == 2
-    again = {r["input"].split("/")[-1]: r["status"] for r in read_summary(out)}
+    assert "failed: " in err
+    # rerun (into a copy, the other tests read the first run): finished inputs are
+    # skipped, failed ones tried again
+    import shutil
+
+    rerun = shutil.copytree(out, tmp_path / "rerun")
+    assert main(["batch", *inputs, "--out", str(rerun), *BATCH_OPTIONS]) == 2
+    again = {r["input"].split("/")[-1]: r["status"] for r in read_summary(rerun)}
     assert again["valve0.vtp"] == "skipped (done)" and again["blob.vtp"] == "failed"
 
 
-def test_batch_on_a_local_dask_cluster_gives_identical_results(inputs, tmp_path):
+def test_batch_on_a_local_dask_cluster_gives_identical_results(inputs, batch_run, tmp_path):
+    """The same inputs on a dask cluster give what the local workers gave, byte for byte."""
     from dask.distributed import LocalCluster
 
     good = inputs[:2]
-    local = tmp_path / "local"
-    assert main(["batch", *good, "--out", str(local), "--workers", "1", "-K", "6", "-L", "12"]) == 0
+    local = batch_run[0]
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                       dashboard_address=None) as cluster:
         dist = tmp_path / "dask"
         assert main(["batch", *good, "--out", str(dist), "--scheduler", cluster.scheduler_address,
                      "-K", "6", "-L", "12"]) == 0
     # both runs wrote one result per input, under the same names
-    fields = sorted(p.relative_to(local) for p in local.glob("*/fields.npz"))
+    fields = sorted(p.relative_to(dist) for p in dist.glob("*/fields.npz"))
     assert len(fields) == len(good)
-    assert sorted(p.relative_to(dist) for p in dist.glob("*/fields.npz")) == fields
+    assert all((local / rel).is_file() for rel in fields)
     for rel in fields:
         with np.load(local / rel) as za, np.load(dist / rel) as zb:
             assert za.files == zb.files and za.files
@@ -70,9 +89,8 @@ def test_batch_on_a_local_dask_cluster_gives_identical_results(inputs, tmp_path)
     assert ma == mb and all(ma)
 
 
-def test_average_command_writes_population_report(inputs, tmp_path):
-    out = tmp_path / "b"
-    assert main(["batch", *inputs[:3], "--out", str(out), "--workers", "2", "-K", "6", "-L", "12"]) == 0
+def test_average_command_writes_population_report(batch_run, tmp_path):
+    out = batch_run[0]
     results = sorted(str(p.parent) for p in out.glob("*/model.json"))
     assert len(results) == 3
     mean = tmp_path / "mean"
