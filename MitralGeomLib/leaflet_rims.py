@@ -70,9 +70,7 @@ def _edge_normals(sides: LeafletSides, loop: np.ndarray) -> np.ndarray:
     from .sheet import ATRIAL, VENTRICULAR
 
     mesh = sides.mesh
-    vertex_normal = np.zeros((mesh.n_points, 3))
-    for k in range(3):
-        np.add.at(vertex_normal, mesh.faces[:, k], sides.sheet_normal)
+    vertex_normal = mesh.vertex_sums(sides.sheet_normal)
     fallback = vertex_normal[cKDTree(mesh.points).query(loop)[1]]
     fallback /= np.maximum(np.linalg.norm(fallback, axis=1, keepdims=True), 1e-300)
     cross = mesh.face_cross()

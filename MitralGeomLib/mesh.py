@@ -152,12 +152,18 @@ class Mesh:
         a = np.repeat(self.face_areas() / 3.0, 3)
         return np.bincount(self.faces.ravel(), weights=a, minlength=self.n_points)
 
+    def vertex_sums(self, face_vectors: np.ndarray) -> np.ndarray:
+        """Per vertex, the sum of the (M, 3) per-triangle vectors over its triangles: (N, 3).
+
+        The same numbers, summed in the same order, as ``np.add.at`` over each corner in
+        turn, several times faster."""
+        corners = self.faces.T.ravel()  # every triangle's first corner, then second, third
+        values = np.tile(np.asarray(face_vectors, float), (3, 1))
+        return np.stack([np.bincount(corners, values[:, c], minlength=self.n_points) for c in range(3)], 1)
+
     def vertex_normals(self) -> np.ndarray:
         """Area-weighted unit vertex normals."""
-        c = self.face_cross()  # length = 2 * area, so the sum is area weighted
-        n = np.zeros_like(self.points)
-        for k in range(3):
-            np.add.at(n, self.faces[:, k], c)
+        n = self.vertex_sums(self.face_cross())  # length = 2 * area, so the sum is area weighted
         norm = np.linalg.norm(n, axis=1, keepdims=True)
         return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
 

@@ -99,6 +99,13 @@ def test_normals_areas_and_topology_of_a_sphere():
     radial = s.points / np.linalg.norm(s.points, axis=1, keepdims=True)
     assert np.einsum("ij,ij->i", s.vertex_normals(), radial).min() > 0.99
     assert np.einsum("ij,ij->i", s.face_normals(), s.face_centroids() / 2).min() > 0.99
+    # per-vertex sums of triangle vectors: each triangle's vector at each of its corners
+    values = np.random.default_rng(1).normal(size=(s.n_faces, 3))
+    expected = np.zeros((s.n_points, 3))
+    for k in range(3):
+        np.add.at(expected, s.faces[:, k], values)
+    assert np.array_equal(s.vertex_sums(values), expected)
+    assert np.allclose(s.vertex_sums(np.ones((s.n_faces, 3)))[:, 0], np.bincount(s.faces.ravel()))
 
 
 def test_boundary_loops_components_and_submesh(phantom):
