@@ -55,7 +55,6 @@ def clean_closed():
     return get
 
 
-
 def sphere_mesh(radius: float, resolution: int):
     """A clean, outward-oriented VTK sphere as a Mesh (a genus-0 surface for tests)."""
     from vtkmodules.vtkFiltersSources import vtkSphereSource

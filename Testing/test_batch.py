@@ -8,7 +8,9 @@ from conftest import sphere_mesh
 import MitralGeomLib as mg
 from MitralGeomLib.cli import main
 
-BATCH_OPTIONS = ["--workers", "2", "-K", "6", "-L", "12"]
+#: small models (the batch machinery is under test, not the fit)
+MODEL_OPTIONS = ["-K", "6", "-L", "12"]
+BATCH_OPTIONS = ["--workers", "2", *MODEL_OPTIONS]
 
 
 @pytest.fixture(scope="module")
@@ -73,7 +75,7 @@ def test_batch_on_a_local_dask_cluster_gives_identical_results(inputs, batch_run
                       dashboard_address=None) as cluster:
         dist = tmp_path / "dask"
         assert main(["batch", *good, "--out", str(dist), "--scheduler", cluster.scheduler_address,
-                     "-K", "6", "-L", "12"]) == 0
+                     *MODEL_OPTIONS]) == 0
     # both runs wrote one result per input, under the same names
     fields = sorted(p.relative_to(dist) for p in dist.glob("*/fields.npz"))
     assert len(fields) == len(good)
@@ -117,7 +119,7 @@ def test_batch_workers_after_a_report_in_the_same_process(inputs, tmp_path):
             model = mg.analyze(mg.read_mesh({inputs[0]!r}), mg.Settings(K=6, L=12))
             write_report(model, {str(tmp_path / "report")!r})
             raise SystemExit(main(["batch", {inputs[0]!r}, {inputs[1]!r}, "--out", {str(tmp_path / "out")!r},
-                                   "--workers", "2", "-K", "6", "-L", "12"]))
+                                   *{BATCH_OPTIONS!r}]))
     """)
     (tmp_path / "report").mkdir()
     (tmp_path / "run.py").write_text(script, encoding="utf-8")
