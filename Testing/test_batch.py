@@ -1,5 +1,8 @@
+import contextlib
 import csv
+import io
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -30,9 +33,6 @@ def inputs(tmp_path_factory):
 def batch_run(inputs, tmp_path_factory):
     """One batch over all the inputs on two local workers, shared by the tests that read its
     results: (output folder, exit code, what it printed to stderr)."""
-    import contextlib
-    import io
-
     out = tmp_path_factory.mktemp("batch")
     err = io.StringIO()
     with contextlib.redirect_stderr(err):
@@ -57,8 +57,6 @@ def test_batch_reports_failures_and_resumes(inputs, batch_run, tmp_path):
     assert "failed: " in err
     # rerun (into a copy, the other tests read the first run): finished inputs are
     # skipped, failed ones tried again
-    import shutil
-
     rerun = shutil.copytree(out, tmp_path / "rerun")
     assert main(["batch", *inputs, "--out", str(rerun), *BATCH_OPTIONS]) == 2
     again = {r["input"].split("/")[-1]: r["status"] for r in read_summary(rerun)}

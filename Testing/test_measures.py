@@ -798,7 +798,7 @@ def test_closed_family_analysed_coaptation_and_tenting(shape):
 
 
 @pytest.mark.parametrize("shape", ["partly_open", "open"])
-def test_leaflets_standing_apart_report_no_coaptation(shape, tmp_path):
+def test_leaflets_standing_apart_report_no_coaptation(shape, tmp_path, clean_closed):
     """Closed-valve phantoms whose leaflets stand apart (closure 0.5 and 0: at least 0.75 /
     1.5 mm between them, more than a third of their thickness): no coaptation is reported,
     and the pair's closest distance is, against the phantom's own leaflets' (measured
@@ -809,9 +809,8 @@ def test_leaflets_standing_apart_report_no_coaptation(shape, tmp_path):
     from MitralGeomLib.closest import SurfaceLocator
     from MitralGeomLib.report import write_report
 
-    ph = make_closed_phantom(FAMILY[shape], n_s=60, n_t=120, n_cap=8)
+    ph, model = clean_closed(shape)
     assert not len(ph.truth.contact_columns("anterior", "posterior", 1.0))
-    model = mg.analyze(ph.leaflets, CHART)
     got = model.measurements()
     pre = "Coaptation anterior - posterior"
     closest = SurfaceLocator(ph.leaflets["posterior"]).query(ph.leaflets["anterior"].points).distance.min()
