@@ -29,11 +29,12 @@ edge, and the margin is where the rounding starts: half a thickness up the colum
 that tip and half a thickness across, square to the column and the rim (`_rim_margins`).
 A chart model stops a rim band short of the commissural edges and is least sure over the
 two thicknesses before that, so where the contact runs to the chart's first or last
-columns the two lines, less those unsure points, run on straight to the plane through the
-commissure (the corner where the free edge meets the commissural edge) across them
-(`_to_commissures`; "... base line extrapolated length" says how much of the base line
-that is); a break in the contact whose base points lie within a thickness of each other
-does not split the lines.
+columns the two lines, less those unsure points, run on to the plane through the
+commissure (the corner where the free edge meets the commissural edge) across them: the
+margin straight, the base line in its own direction but kept on the band, following the
+margin's curve (`_to_commissures`; "... base line extrapolated length" says how much of
+the base line that is); a break in the contact whose base points lie within a thickness
+of each other does not split the lines.
 "Coaptation <L1> - <L2> area (3D)" (the mean of the contact areas on both leaflets, and
 the band the lines are carried on over at the commissures),
 "... base line length", "... margin line length" (along the touching columns),
@@ -62,6 +63,8 @@ from .measures import best_fit_plane, minimal_surface, polyline_length, resample
 
 #: Coaptation height percentiles, SlicerHeart's.
 PERCENTILES = (10, 25, 50, 75, 90)
+#: Spacing (mm) of the base line's points the heights are measured from.
+HEIGHT_STEP_MM = 0.1
 
 
 class CoaptationLines(NamedTuple):
@@ -558,6 +561,66 @@ def _straight_on(curve: np.ndarray, corner: np.ndarray, drop_mm: float, over_mm:
     return np.vstack([kept, kept[-1] + reach * u]), reach
 
 
+def _along_the_band(base: np.ndarray, margin: np.ndarray, up: np.ndarray, step_mm: float,
+                    smooth_mm: float) -> np.ndarray:
+    """``base`` whose last point was carried on straight (`_straight_on`) to a plane
+    across that direction, the stretch carried on kept on the band instead: at points
+    about ``step_mm`` apart, each moved across the band into the plane through the point
+    of ``margin`` as far along the margin (from the foot of the last base point found, by
+    the point's distance along the margin's direction there, that direction taken over
+    ``smooth_mm``), spanned by the margin's direction there and the band's up direction
+    ``up`` (towards the annulus; square to the margin), offset across it as the base
+    line's last point found is, and run on to the same plane. Left straight where the
+    margin there runs back against the line, or the band curls away before reaching the
+    plane (within three times the straight line's length).
+
+    The free edge curves towards each commissure (in plan, as the line where the leaflets
+    meet does), and a straight line carried on from the base line leaves the band on the
+    outside of that curve: by about half a millimetre at the commissure, which the height
+    measured to the margin then counts in. The points follow the margin by distance along
+    it, not by closest point: a free edge that curls keeps them in order."""
+    if len(base) < 2 or np.linalg.norm(base[-1] - base[-2]) < 1e-9:
+        return base
+    last, end = base[-2], base[-1]
+    straight = float(np.linalg.norm(end - last))
+    u = (end - last) / straight
+    rail = _densify(margin, 0.02)
+    along = arclength(rail)
+    # a margin found column by column turns at its points, and the carried points may lie
+    # a millimetre or more from it
+    half = max(2, int(round(0.5 * smooth_mm / 0.02)))
+    ahead = np.clip(np.arange(len(rail)) + half, 0, len(rail) - 1)
+    behind = np.clip(np.arange(len(rail)) - half, 0, len(rail) - 1)
+    tangents = rail[ahead] - rail[behind]
+    tangents /= np.maximum(np.linalg.norm(tangents, axis=1, keepdims=True), 1e-12)
+    foot = int(cKDTree(rail).query(last)[1])
+    if tangents[foot] @ u <= 0.0:
+        return base
+
+    def across(tangent):
+        normal = np.cross(tangent, up[None, :] - (tangent @ up)[:, None] * tangent)
+        size = np.linalg.norm(normal, axis=1, keepdims=True)
+        return np.where(size > 1e-9, normal / np.maximum(size, 1e-12), 0.0)
+
+    # kept as far across the band as the base line was where it was last found (on the
+    # band for exact sides; a model's may lie off it by its error)
+    offset = float((last - rail[foot]) @ across(tangents[foot][None, :])[0])
+    for further in (smooth_mm, straight + smooth_mm, 2.0 * straight + smooth_mm):
+        stretch = _densify(np.vstack([last, end + further * u]), step_mm)[1:]
+        feet = np.clip(np.searchsorted(along, along[foot] + (stretch - last) @ tangents[foot]), 0, len(rail) - 1)
+        n = across(tangents[feet])
+        stretch = stretch - (np.einsum("ij,ij->i", stretch - rail[feet], n) - offset)[:, None] * n
+        # up to the plane the straight line stopped at
+        past = (stretch - end) @ u
+        if past[0] >= 0:
+            return base
+        if (past >= 0).any():
+            k = int(np.argmax(past >= 0))
+            a = past[k - 1] / (past[k - 1] - past[k])
+            return np.vstack([base[:-1], stretch[:k], stretch[k - 1] + a * (stretch[k] - stretch[k - 1])])
+    return base
+
+
 def _free_edge_rim(surfaces: dict, grid: tuple[int, int]) -> np.ndarray | None:
     """On a chart model's surfaces, whose last row is the free edge's rim (point data
     ``rim``), that row ((columns, 3) mm; its ends are the corners where the commissural
@@ -581,12 +644,16 @@ def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, rim: np.nda
     the commissure's rounded edge: the last columns' partings rise and their contacts may
     stop short of the rim. So the base line's last two thicknesses are dropped, and the
     margin's columns within two thicknesses of the end whose contact does not reach the
-    rim (unless none of the run's does); each line then runs on straight (the base line
-    in its direction over the four thicknesses before, the margin, which follows the rim,
-    over two) to the plane through the corner where the free edge meets the commissural
-    edge (the rim's end), across that direction. A base line shorter than those six
-    thicknesses is left as found. (Where a third leaflet meets the pair, at a
-    three-leaflet valve's centre, the contact ends mid-chart: not carried on there.)
+    rim (unless none of the run's does); each line then runs on (the base line in its
+    direction over the four thicknesses before, the margin, which follows the rim, over
+    two) to the plane through the corner where the free edge meets the commissural edge
+    (the rim's end), across that direction: the margin straight, the base line kept on
+    the band (`_along_the_band`; the band's up direction the sum of the margin-to-base
+    chords of the columns two to three thicknesses from the run's end, about where the
+    base line's last point kept lies, so a taller band there counts more than a contact
+    with next to no height). A base line shorter than those six thicknesses is left as
+    found. (Where a third leaflet meets the pair, at a three-leaflet valve's centre, the
+    contact ends mid-chart: not carried on there.)
     """
     carried, ends = 0.0, [(False, False), (False, False)]
     if len(base) < 2 or arclength(base)[-1] < 6.0 * thickness_mm:
@@ -607,6 +674,16 @@ def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, rim: np.nda
             m = np.delete(m, [len(m) - 1 - k for k in unsure], axis=0)
         m, reach = _straight_on(m, corner, 0.0, 2.0 * thickness_mm)
         b, added = _straight_on(b, corner, 2.0 * thickness_mm, 4.0 * thickness_mm)
+        if added > 0:  # its last point is the one carried on
+            # the band's up direction: from margin to base over the columns two to three
+            # thicknesses from the run's end (about where the base line's last point kept
+            # lies), the taller bands counting more
+            back = np.abs(along_rim[[f[0] for f in cs]] - along_rim[cs[-1][0]])
+            over = (back >= 2.0 * thickness_mm) & (back <= 3.0 * thickness_mm)
+            up = np.sum([f[1] - f[2] for f, k in zip(cs, over, strict=True) if k] or [f[1] - f[2] for f in cs], axis=0)
+            kept = len(b) - 1
+            b = _along_the_band(b, m, up / max(np.linalg.norm(up), 1e-12), HEIGHT_STEP_MM, thickness_mm)
+            added = float(arclength(b[kept - 1:])[-1])
         carried += added
         ends[int(last)] = (added > 0, reach > 0)
         base, margin = (b, m) if last else (b[::-1], m[::-1])
@@ -695,7 +772,7 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
     # SlicerHeart's height: from each point of the base line (evenly spaced along it) to
     # the closest point of the margin line
     margin = np.vstack([_densify(m, 0.05) for m in margin_runs])
-    base_pts = np.vstack([_densify(b, 0.1) for b in base_runs])
+    base_pts = np.vstack([_densify(b, HEIGHT_STEP_MM) for b in base_runs])
     heights = cKDTree(margin).query(base_pts)[0]
     return {"area": 0.5 * (area + two[1]) + end_area, "base": np.vstack(base_runs), "margin": np.vstack(margin_runs),
             "notch": _despiked(np.array([f[1] for f in over_crest if not f[5]]).reshape(-1, 3)),

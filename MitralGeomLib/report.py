@@ -290,11 +290,12 @@ def coaptation_figure(plt, model, directory: Path) -> Path | None:
 
 
 def figures(model, directory) -> list[Path]:
-    """Write the report's PNG figures; returns their paths."""
+    """Write the report's PNG figures in ``directory`` (made if missing); returns their paths."""
     plt = pyplot()
     from .reconstruct import thickness
 
     directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
     out = []
     sq = model.superquadric
     from .leaflets import ChartLeaflet
@@ -408,7 +409,7 @@ def figures(model, directory) -> list[Path]:
 
 
 def write_report(model, directory) -> list[Path]:
-    """report.json, the figures and report.html in ``directory``."""
+    """report.json, the figures and report.html in ``directory`` (made if missing)."""
     directory = Path(directory)
     pngs = figures(model, directory)
     meas = model.measurements()

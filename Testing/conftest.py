@@ -3,7 +3,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import MitralGeomLib as mg
+
 ROOT = Path(__file__).resolve().parents[1]
+#: Leaflets given apart, each modelled over a chart of its own (default chart settings).
+CHART = mg.Settings(leaflet_model="chart")
 
 
 def read_png(path):
@@ -22,16 +26,12 @@ def read_png(path):
 
 @pytest.fixture(scope="session")
 def phantom():
-    import MitralGeomLib as mg
-
     return mg.make_phantom()
 
 
 @pytest.fixture(scope="session")
 def clean_model():
     """The default phantom and its analysis with default settings (shared by several suites)."""
-    import MitralGeomLib as mg
-
     ph = mg.make_phantom()
     return ph, mg.analyze(ph.mesh)
 
@@ -41,7 +41,6 @@ def clean_closed():
     """``get(family)``: a clean closed phantom of that family (60 x 120 chart rows, 8 cap
     segments) and its analysis leaflet by leaflet with default chart settings, made once
     per session (shared by several suites; read-only)."""
-    import MitralGeomLib as mg
     from MitralGeomLib.phantom_closed import closed_phantom_family, make_closed_phantom
 
     made = {}
@@ -49,7 +48,7 @@ def clean_closed():
     def get(family: str):
         if family not in made:
             ph = make_closed_phantom(dict(closed_phantom_family())[family], n_s=60, n_t=120, n_cap=8)
-            made[family] = (ph, mg.analyze(ph.leaflets, mg.Settings(leaflet_model="chart")))
+            made[family] = (ph, mg.analyze(ph.leaflets, CHART))
         return made[family]
 
     return get

@@ -3,6 +3,7 @@ closed-valve phantom family's truth: thickness, rims, ring, fidelity, label maps
 
 import numpy as np
 import pytest
+from conftest import CHART
 from scipy.spatial import cKDTree
 
 import MitralGeomLib as mg
@@ -15,7 +16,6 @@ from MitralGeomLib.phantom_closed import (
     resolution_for,
 )
 
-CHART = mg.Settings(leaflet_model="chart")
 FAMILY = dict(closed_phantom_family())
 RING = ("Annulus circumference (3D)", "A-P distance", "AL-PM distance")
 

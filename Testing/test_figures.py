@@ -6,7 +6,7 @@ import re
 
 import numpy as np
 import pytest
-from conftest import read_png
+from conftest import CHART, read_png
 
 import MitralGeomLib as mg
 from MitralGeomLib.phantom import PhantomShape
@@ -64,7 +64,7 @@ def charts(tmp_path_factory):
     from MitralGeomLib.phantom_closed import make_closed_phantom
 
     ph = make_closed_phantom()
-    model = mg.analyze(ph.leaflets, mg.Settings(leaflet_model="chart"))
+    model = mg.analyze(ph.leaflets, CHART)
     out = tmp_path_factory.mktemp("charts")
     return model, {p.name: p for p in figures(model, out)}
 

@@ -3,6 +3,7 @@ phantom's truth, and the pieces they are built from (closest points, sheet sides
 
 import numpy as np
 import pytest
+from conftest import CHART
 from scipy.spatial import cKDTree
 
 import MitralGeomLib as mg
@@ -12,8 +13,6 @@ from MitralGeomLib.leaflets import QUALITY_BOUNDS, quality_warnings, smooth_arc
 from MitralGeomLib.partition import UNASSIGNED
 from MitralGeomLib.sheet import leaflet_sides
 from MitralGeomLib.superquadric import grid_faces
-
-CHART = mg.Settings(leaflet_model="chart")
 
 
 @pytest.fixture(scope="module")
@@ -207,7 +206,7 @@ def test_clean_open_phantom_apart_meets_at_its_commissures():
     MAX_TILT_COS`): at the cut ends they are not, and their mean had put the arcs' ends
     6 mm apart."""
     parts = {n: mg.make_phantom(leaflet=n).mesh for n in ("anterior", "posterior")}
-    model = mg.analyze(parts, mg.Settings(leaflet_model="chart"))
+    model = mg.analyze(parts, CHART)
     assert model.warnings == []
     assert max(q["commissure_gap_mm"] for q in model.quality.values()) < 3.0
 

@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import read_png
+from conftest import CHART, read_png
 from scipy.integrate import quad
 from scipy.spatial import cKDTree
 
@@ -21,18 +21,22 @@ from MitralGeomLib.phantom_closed import closed_phantom_family, make_closed_phan
 from MitralGeomLib.superquadric import grid_faces
 
 FAMILY = dict(closed_phantom_family())
-CHART = mg.Settings(leaflet_model="chart")
 HALVES, QUADRANTS = ("A", "P", "AL", "PM"), ("AAL", "PAL", "APM", "PPM")
 
 
-def _kaiser(name: str, what: str):
+def _sample(relative: str):
+    """A shipped sample file's path; the test is skipped where it is not shipped."""
     try:
-        path = mg.sample_data_path(f"kaiser_annulus/kaiser_{name}_{what}_mm.csv")
+        path = mg.sample_data_path(relative)
     except mg.InputError:
         pytest.skip("sample data folder not found")
     if not path.is_file():
         pytest.skip(f"{path} not shipped")
     return path
+
+
+def _kaiser(name: str, what: str):
+    return _sample(f"kaiser_annulus/kaiser_{name}_{what}_mm.csv")
 
 
 # ------------------------------------------------------------------ analytic ring
@@ -330,10 +334,10 @@ def _columns(js, base_z, margin_z, at_rim, step=0.25):
 
 
 def test_coaptation_lines_carried_on_to_the_commissures():
-    """Lines ending by a chart's edge run on straight, less their unsure ends, to the plane
-    through the corner; lines ending away from it are left as found; a contact stopping
-    short of the rim keeps its margin; breaks join only where the bases stay within a
-    thickness."""
+    """Lines ending by a chart's edge run on straight (on a straight band), less their
+    unsure ends, to the plane through the corner; lines ending away from it are left as
+    found; a contact stopping short of the rim keeps its margin; breaks join only where the
+    bases stay within a thickness."""
     from MitralGeomLib.coaptation import _column_runs, _straight_on, _to_commissures
 
     # a straight line whose last millimetre rises: dropped, the rest carried on to x = 12
@@ -392,6 +396,67 @@ def test_coaptation_lines_carried_on_to_the_commissures():
     assert [(found[r[0]][0], found[r[-1]][0]) for r in runs] == [(2, 79), (85, 118)]
 
 
+def _on_cylinder(radius: float, angles: np.ndarray, z: float) -> np.ndarray:
+    """Points on the vertical cylinder of ``radius`` (mm) through the origin, tangent to
+    the x axis there, at ``angles`` (rad) round it and height ``z``."""
+    return np.stack([radius * np.sin(angles), radius * (1.0 - np.cos(angles)), np.full(len(angles), z)], 1)
+
+
+def test_base_line_carried_on_along_a_curving_band():
+    """Where the free edge curves towards the commissure the base line is carried on along
+    the band, not off it on a straight line: a band on a cylinder of radius 10 mm, 2 mm
+    high, its contact ending 0.5 mm from each corner; the base line carried on keeps to the
+    cylinder and 2 mm above the margin, up to the plane the straight line stops at."""
+    from MitralGeomLib.coaptation import _straight_on, _to_commissures
+
+    R, thick = 10.0, 1.0
+    angle = np.linspace(0.0, 3.0, 121)  # 30 mm of free edge, columns 0.25 mm apart
+    rim, js = _on_cylinder(R, angle, -3.0), np.arange(2, 119)
+    run = [(int(j), b, m, 0.0, np.array([0.0, 0.0, -1.0]), False, True)
+           for j, b, m in zip(js, _on_cylinder(R, angle[js], 0.0), _on_cylinder(R, angle[js], -2.0), strict=True)]
+    base, margin = np.array([f[1] for f in run]), np.array([f[2] for f in run])
+    b, m, carried, ends = _to_commissures(run, base, margin, rim, thick)
+    assert ends == ((True, True), (True, True))
+    # on the cylinder and level (the margin's own straight last 0.5 mm, and the base line's
+    # last 0.1-0.2 mm beyond the margin's end, keep to their tangent planes: 0.06 mm out)
+    off = np.abs(np.hypot(b[:, 0], b[:, 1] - R) - R)
+    assert np.abs(b[:, 2]).max() < 1e-4 and off[np.abs(angle[60] - np.arctan2(b[:, 0], R - b[:, 1])) < 1.4].max() < 1e-3
+    assert off.max() < 0.07
+    heights = cKDTree(_even(m, 0.005)).query(_even(b, 0.1))[0]
+    assert np.abs(heights - 2.0).max() < 0.01
+    # a straight line from two thicknesses in would have left the band by 0.8 mm at the corner
+    straight, _ = _straight_on(base, rim[-1], 2.0 * thick, 4.0 * thick)
+    assert np.hypot(straight[-1, 0], straight[-1, 1] - R) - R > 0.5
+    # ... and it stops at that line's plane, across its direction through the corner
+    u = (straight[-1] - straight[-2]) / np.linalg.norm(straight[-1] - straight[-2])
+    assert (b[-1] - straight[-1]) @ u == pytest.approx(0.0, abs=1e-9)
+    # which, for a line following the band, lies by the corner: the carried length is that
+    # of the arc from the last base point kept to the corner, at both ends
+    kept = np.arctan2(straight[-2, 0], R - straight[-2, 1])
+    assert carried == pytest.approx(2.0 * R * (angle[-1] - kept), abs=0.1)
+    # on tighter bends too (the band turning 20-30 deg over the stretch carried on): on the
+    # band, and up to that plane (running on only a thickness past it, the line had
+    # stopped up to 1 mm short)
+    from MitralGeomLib.coaptation import _along_the_band
+
+    for radius, thick_mm in ((8.0, 1.5), (6.0, 1.5), (8.0, 2.0)):
+        a = np.linspace(0.0, 30.0 / radius, 121)
+        margin = _on_cylinder(radius, a, -1.0)
+        line, _ = _straight_on(_on_cylinder(radius, a, 0.0)[:117], margin[-1], 2.0 * thick_mm, 4.0 * thick_mm)
+        got = _along_the_band(line, margin, np.array([0.0, 0.0, 1.0]), 0.1, thick_mm)
+        u = (line[-1] - line[-2]) / np.linalg.norm(line[-1] - line[-2])
+        assert len(got) > len(line) and (got[-1] - line[-1]) @ u == pytest.approx(0.0, abs=1e-9), radius
+        assert abs(np.hypot(got[-1, 0], got[-1, 1] - radius) - radius) < 1e-3, radius
+    # a free edge that curls back by the last base point kept (a loop 0.8 mm round there):
+    # carried on straight, as before, not along the loop
+    x, loop = np.arange(0.0, 22.01, 0.25), np.linspace(0.0, 2.0 * np.pi, 40)
+    on_x = lambda xs: np.stack([xs, 0 * xs, 0 * xs], 1)  # noqa: E731
+    curl = np.vstack([on_x(x[x < 19.0]), np.stack([np.full(40, 19.0), 0.8 * np.sin(loop), 0.8 * (1.0 - np.cos(loop))], 1),
+                      on_x(x[x > 19.0])])
+    line, _ = _straight_on(np.stack([x, 0 * x, np.full(len(x), 2.0)], 1), np.array([22.0, 0.0, 0.0]), 1.5, 6.0)
+    assert _along_the_band(line, curl, np.array([0.0, 0.0, 1.0]), 0.1, 1.5) is line
+
+
 def _chart_layout_sides(leaf, n_s=150, n_t=120, band_mm=1.0):
     """The truth leaflet's sides laid out as a chart model's (`ChartLeaflet.surfaces`):
     columns a band in from the commissural edges, rows from the annulus to 0.3 band above
@@ -425,12 +490,14 @@ def _chart_layout_sides(leaf, n_s=150, n_t=120, band_mm=1.0):
 def test_coaptation_on_exact_sides_in_a_chart_models_layout(shape):
     """The measurement alone, without a model's error: the construction's exact sides laid
     out as a chart model's (`_chart_layout_sides`), at the contact tolerance an analysis
-    would use. Lines within 2% (measured -1.5 to +0.1%), the area within 2.5% (-1.0 /
-    -1.8%; it includes the band the lines are carried on over), heights (mean, max,
-    25th-90th percentiles) within 0.08 mm (measured within 0.05). The lowest heights lie
+    would use. Lines within 2% (measured -1.2 to +0.6%), the area within 2.5% (-1.2 /
+    -1.9%; it includes the band the lines are carried on over), heights (mean, max,
+    25th-90th percentiles) within 0.08 mm (measured within 0.06). The lowest heights lie
     in the last two millimetres by each commissure, a band beyond the chart's columns,
-    where the lines run on straight while the band narrows: min and 10th percentile
-    within 0.3 mm (measured +0.13 to +0.23, too high). Before the margin was taken square
+    where the lines are carried on while the band narrows: min and 10th percentile
+    within 0.3 mm (measured +0.08 to +0.23, too high; +0.13 to +0.23 while the base line
+    was carried on straight, leaving the band where the free edge curves towards the
+    commissure, `coaptation._along_the_band`). Before the margin was taken square
     to the column and the rim (`coaptation._rim_margins`) and the columns ran to it, the
     heights were 0.1-0.25 mm high and the area 3-4% large on these sides.
 
@@ -438,8 +505,8 @@ def test_coaptation_on_exact_sides_in_a_chart_models_layout(shape):
     fold, so along the column the gap grows a little slower than the square law the
     parting is extrapolated with (`coaptation._parting`; the square root of the gap is
     concave there, not straight): the bases come out low by about 0.2 mm and the heights
-    with them (measured: mean -0.16, 25th-90th percentiles and max -0.18 to -0.22 mm, the
-    area -6.9%); within 0.25 mm and 8% here. A fit of that curvature (a quadratic in the
+    with them (measured: mean -0.18, 25th-90th percentiles and max -0.20 to -0.22 mm, the
+    area -7.1%); within 0.25 mm and 8% here. A fit of that curvature (a quadratic in the
     square root) gets these sides within 0.06 mm, but on the ten analysed closed
     phantoms, whose crest the model rounds, it puts the mean heights 0.04-0.21 mm high
     (the straight fit: -0.02 to +0.12), so it is not used."""
@@ -738,11 +805,11 @@ def test_closed_family_analysed_coaptation_and_tenting(shape):
     commissure the modelled mid-sheet leans, the sides keep 0.02-0.08 mm apart over the
     contact and the partings sit 0.1-0.2 mm high (the leaflets part at a grazing angle
     there, so hundredths of a millimetre in the sides move a parting by tenths), and the
-    last two millimetres are carried on straight while the band narrows, which alone puts
-    the lowest heights 0.13-0.23 mm high on exact sides
+    last two millimetres are carried on while the band narrows, which alone puts the
+    lowest heights 0.08-0.23 mm high on exact sides
     (`test_coaptation_on_exact_sides_in_a_chart_models_layout`). So: 25th percentile
-    within 0.2 mm (measured +0.09 to +0.11), min and 10th percentile within 0.35 mm (+0.20
-    to +0.30, always too high), the area within 5% (+2.2 to +4.5%). Until the thickness
+    within 0.2 mm (measured +0.07 to +0.11), min and 10th percentile within 0.35 mm (+0.07
+    to +0.29, always too high), the area within 5% (+1.9 to +4.3%). Until the thickness
     was bounded by the side-to-side distance there (`leaflets._fit_leaflet`: the offsets
     along the leaning normal ran up to 0.4 mm thin at the corners), min and 10th
     percentile were +0.27 to +0.40 mm and the 25th percentile +0.14 to +0.18. Until the
@@ -758,9 +825,11 @@ def test_closed_family_analysed_coaptation_and_tenting(shape):
     fresh install's newer wheels: there the contact of one column just past the two
     thicknesses by the commissure that `coaptation._to_commissures` leaves out stops 0.5 mm
     short of the rim, a spike in the line). A band only 2.5 mm high (short coaptation): the
-    mean +0.12 mm and the area +9.9%, the commissural stretches being a larger part of it.
-    Measured through all ten: lines -0.8 to +0.5%, mean heights -0.02 to +0.12 mm, min 0.00
-    to +0.28, 10th percentile +0.21 to +0.30, 25th +0.06 to +0.18 mm, area +1.5 to +9.9%.
+    mean +0.11 mm and the area +9.7%, the commissural stretches being a larger part of it.
+    Measured through all ten: lines -0.8 to +0.9%, mean heights -0.02 to +0.11 mm, min -0.04
+    to +0.23, 10th percentile +0.17 to +0.29, 25th +0.05 to +0.18 mm, area +1.4 to +9.7%
+    (min +0.00 to +0.28, 10th percentile +0.21 to +0.30 while the base line was carried on
+    straight to the commissures).
     """
     ph = make_closed_phantom(FAMILY[shape], n_s=60, n_t=120, n_cap=8)
     model = mg.analyze(ph.leaflets, FINE_CHART)
@@ -785,7 +854,7 @@ def test_closed_family_analysed_coaptation_and_tenting(shape):
         assert abs(got[f"{pre} {key}"] / band[key] - 1) < bound, (key, got[f"{pre} {key}"], band[key])
     # carried on at both commissures, each from two thicknesses in (the leaflets are about
     # 1 mm thick) past the contact's last 0.25-0.75 mm short of the chart's edge: measured
-    # 3.0-5.0 mm (4.8-5.4 before the thickness was bounded by the side-to-side distance;
+    # 3.0-5.1 mm (4.8-5.4 before the thickness was bounded by the side-to-side distance;
     # the contact now reaches nearer the chart's edge)
     carried = got[f"{pre} base line extrapolated length"]
     print(f"  base line extrapolated: {carried:.2f} mm")
@@ -928,8 +997,8 @@ def test_three_leaflet_phantom_analysed_tenting():
     # height's notch comes from the coaptation base lines)
     assert not [k for k in got if k.startswith("Coaptation") or k == "Tenting height"]
     # ... but measured all the same, each pair against the construction's contact at the
-    # same tolerance (`ClosedValveTruth.contact_columns`). Measured: base lines -8.3 / -9.1
-    # / -11.2%, margins -1.4 / -2.5 / -2.2%, mean heights within 0.22 mm; the largest
+    # same tolerance (`ClosedValveTruth.contact_columns`). Measured: base lines -8.3 / -9.0
+    # / -11.0%, margins -1.4 / -2.6 / -2.2%, mean heights within 0.24 mm; the largest
     # heights 0.6-1.0 mm low, where the three meet (see `valve_measures`). Before, the
     # septal - posterior base line climbed the commissural edges meeting end-on at the high
     # commissure to the annulus (its chart's free edge ran on up them): 59% long, its
@@ -984,9 +1053,9 @@ def test_label_map_route_tenting_and_billow_heights(shape):
                                             for k in ("Tenting height", "Billow height")})
     for key, bound in (("Tenting height", 0.8), ("Billow height", 0.25)):
         assert abs(got[key] - truth[key]) < bound, (key, got[key], truth[key])
-    # the coaptation, same limits: mean height within half a voxel (measured +0.24 / +0.05
-    # mm: carried on straight to the commissures, the base line keeps the rise it has by
-    # them on these surfaces), the base line's length within 15% (+10.0 / +2.9%; each
+    # the coaptation, same limits: mean height within half a voxel (measured +0.23 / +0.04
+    # mm: carried on to the commissures, the base line keeps the rise it has by them on
+    # these surfaces), the base line's length within 15% (+10.3 / +3.2%; each
     # column's base is found on its own, and the line is smoothed over half a thickness:
     # it was +23%)
     pre = "Coaptation anterior - posterior"
@@ -1078,9 +1147,10 @@ def test_every_metric_has_a_unit_and_the_report_shows_scallops(closed_valve, tmp
         assert model.units(key) or key in ("Sphericity index (A-P / AL-PM)",), key
     assert model.units("Annulus bending angle (A-P)") == "deg" and model.units("Tenting volume") == "mm*mm*mm"
     assert unit_of("Scallop P2 area (3D)") == "mm*mm" and unit_of("Coaptation a - b height (min)") == "mm"
-    files = write_report(model, tmp_path)
-    assert (tmp_path / "scallops.png") in files and (tmp_path / "coaptation.png") in files
-    assert "thirds of the angle" in (tmp_path / "report.html").read_text(encoding="utf-8")
+    out = tmp_path / "results" / "report"  # made where it does not exist yet
+    files = write_report(model, out)
+    assert (out / "scallops.png") in files and (out / "coaptation.png") in files
+    assert "thirds of the angle" in (out / "report.html").read_text(encoding="utf-8")
     # the scallop array on the medial surfaces reaches Slicer as point data
     surf = add_scallop_arrays(model, model.surfaces())
     for name, first in (("anterior", 0), ("posterior", 3)):
@@ -1096,12 +1166,7 @@ def test_mvtool_sample_every_quantity_physiological():
     """The shipped closed 3-D TEE valve: every quantity present, finite, in range."""
     from MitralGeomLib import imaging
 
-    try:
-        path = mg.sample_data_path("mvtool_3dtee/008_00_gt.nii.gz")
-    except mg.InputError:
-        pytest.skip("sample data folder not found")
-    if not path.is_file():
-        pytest.skip(f"{path} not shipped")
+    path = _sample("mvtool_3dtee/008_00_gt.nii.gz")
     model = mg.analyze(imaging.label_surfaces(imaging.read_image(path), {"anterior": 2, "posterior": 3}))
     got = model.measurements()
     pre = "Coaptation anterior - posterior"
@@ -1139,6 +1204,25 @@ def test_mvtool_sample_every_quantity_physiological():
     assert got[f"{pre} leaflet distance (min)"] <= got[f"{pre} leaflet distance (median)"] < \
         got["Coaptation contact tolerance"]
     assert got[f"{pre} height (min)"] <= got[f"{pre} height (mean)"] <= got[f"{pre} height (max)"]
+
+
+@pytest.mark.parametrize("sample", ["008_00_gt", "008_00_pred"])
+def test_coaptation_lines_on_the_3d_tee_samples_run_unbroken(sample):
+    """On a real valve's modelled sides (the shipped 3-D TEE label maps, manual and a
+    neural network's) the base line carried on to the commissures follows the free edge
+    without jumps: no step along it longer than 0.5 mm (its found points lie up to 0.28 mm
+    apart). Found by closest points on the margin, the carried stretch jumped 1.8 mm
+    where the network's free edge curls; carried on straight, it was one step of 3.6 mm."""
+    from MitralGeomLib import imaging
+    from MitralGeomLib.valve_measures import valve_coaptation
+
+    path = _sample(f"mvtool_3dtee/{sample}.nii.gz")
+    model = mg.analyze(imaging.label_surfaces(imaging.read_image(path), {"anterior": 2, "posterior": 3}))
+    rows, lines = valve_coaptation(model)
+    assert rows["Coaptation anterior - posterior base line extrapolated length"] > 0.5  # carried on somewhere
+    for run in lines[("anterior", "posterior")].base_runs:
+        steps = np.linalg.norm(np.diff(run, axis=0), axis=1)
+        assert steps.max() < 0.5, (len(run), steps.max())
 
 
 def test_cli_analyze_takes_annulus_and_papillary_files(closed_valve, tmp_path, monkeypatch):

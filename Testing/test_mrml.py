@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from conftest import CHART
 
 import MitralGeomLib as mg
 
@@ -272,8 +273,7 @@ def test_coaptation_lines_shown_and_emptied_when_gone(scene):
     from MitralGeomLib.valve_measures import valve_coaptation
 
     family = dict(closed_phantom_family())
-    settings = mg.Settings(leaflet_model="chart")
-    model = mg.analyze(make_closed_phantom(family["default"]).leaflets, settings)
+    model = mg.analyze(make_closed_phantom(family["default"]).leaflets, CHART)
     nodes = mrml.model_to_scene(scene, model, "Closed valve")
     lines = valve_coaptation(model)[1][("anterior", "posterior")]
     for role, runs, colour in (("coaptation_base", lines.base_runs, (1.0, 0.0, 0.0)),
@@ -284,7 +284,7 @@ def test_coaptation_lines_shown_and_emptied_when_gone(scene):
         assert poly.GetNumberOfLines() == sum(len(r) - 1 for r in runs)
         assert np.allclose(nodes[role].GetDisplayNode().GetColor(), colour)
     assert nodes["coaptation_base"].GetName() == "coaptation base line"
-    apart = mg.analyze(make_closed_phantom(family["partly_open"]).leaflets, settings)
+    apart = mg.analyze(make_closed_phantom(family["partly_open"]).leaflets, CHART)
     again = mrml.model_to_scene(scene, apart, "Closed valve")
     assert "coaptation_base" not in again and "coaptation_margin" not in again
     for role in ("coaptation_base", "coaptation_margin"):
