@@ -7,8 +7,9 @@ Every figure carries its key facts in its PNG metadata (`save_figure`), so that 
 shows can be checked by reading the file back: ``Title`` (the figure's title, else its
 panels' titles), ``Description`` (a line ``<quantity> colour range (<unit>): <lo> <hi>`` a
 colour bar, then any notes of the figure's own) and ``MitralGeom facts`` (JSON: per panel
-its title, axis labels and limits, pixel box, texts, legend and colour scales with their
-limits, data range, colour map and unit). Colour scales: thickness spans the field's range;
+its title, axis labels and limits, pixel box and those of its title and labels, texts,
+legend and colour scales with their limits, data range, colour map and unit; the colour
+bars' pixel boxes). Colour scales: thickness spans the field's range;
 signed quantities (deviations from the superquadric, model - measured) on a diverging map
 span a range symmetric about zero, +-max|value|, so that white is zero; spectra span
 -100 to 0 dB (relative to the largest coefficient).
@@ -40,8 +41,10 @@ def _colour_scale(m, bar) -> dict:
 
 def figure_facts(fig, dpi: float) -> dict:
     """What a drawn figure shows: per panel (axes other than colour bars) its title, axis
-    labels and limits, its box in the image's pixels (left, top, right, bottom), its texts,
-    legend entries and colour scales (`report` module notes); the figure's title."""
+    labels and limits, its box in the image's pixels (left, top, right, bottom), the boxes
+    of its title and axis labels, its texts, legend entries and colour scales (`report`
+    module notes); the figure's title; the boxes of its colour bars with their ticks and
+    labels."""
     from matplotlib.cm import ScalarMappable
 
     bars = {}
@@ -50,16 +53,28 @@ def figure_facts(fig, dpi: float) -> dict:
             if isinstance(m, ScalarMappable) and getattr(m, "colorbar", None) is not None:
                 bars[m.colorbar.ax] = m.colorbar
     width, height = fig.get_size_inches() * dpi
+    renderer = fig.canvas.get_renderer()
+
+    def pixel_box(bbox) -> list[int]:
+        # via figure fractions: the boxes were drawn at the saved dpi, not the figure's own
+        f = bbox.transformed(fig.transFigure.inverted())
+        return [round(f.x0 * width), round((1 - f.y1) * height), round(f.x1 * width), round((1 - f.y0) * height)]
+
     panels = []
     for ax in fig.axes:
         if ax in bars:
             continue
+        labels = {"title": ax.title, "xlabel": ax.xaxis.label, "ylabel": ax.yaxis.label}
+        if hasattr(ax, "zaxis"):
+            labels["zlabel"] = ax.zaxis.label
         box = ax.get_position()
         legend = ax.get_legend()
         panel = {"title": ax.get_title(), "xlabel": ax.get_xlabel(), "ylabel": ax.get_ylabel(),
                  "xlim": [float(v) for v in ax.get_xlim()], "ylim": [float(v) for v in ax.get_ylim()],
                  "bbox_px": [round(box.x0 * width), round((1 - box.y1) * height), round(box.x1 * width),
                              round((1 - box.y0) * height)],
+                 "label_boxes_px": {k: pixel_box(t.get_window_extent(renderer)) for k, t in labels.items()
+                                    if t.get_visible() and t.get_text()},
                  "texts": [t.get_text() for t in ax.texts],
                  "legend": [t.get_text() for t in legend.get_texts()] if legend is not None else [],
                  "colour": [_colour_scale(m, getattr(m, "colorbar", None)) for m in (*ax.collections, *ax.images)
@@ -68,8 +83,10 @@ def figure_facts(fig, dpi: float) -> dict:
             panel["zlabel"] = ax.get_zlabel()
         panels.append(panel)
     sup = getattr(fig, "_suptitle", None)
+    colour_bars = [pixel_box(bar.ax.get_tightbbox(renderer)) for bar in bars.values()]
     title = sup.get_text() if sup is not None and sup.get_text() else " | ".join(p["title"] for p in panels if p["title"])
-    return {"title": title, "size_px": [round(width), round(height)], "panels": panels}
+    return {"title": title, "size_px": [round(width), round(height)], "panels": panels,
+            "colour_bar_boxes_px": colour_bars}
 
 
 def save_figure(fig, path: Path, dpi: int = 110, description: str | None = None) -> Path:
@@ -162,7 +179,7 @@ def _chart_figures(plt, leaf, directory: Path, tag: str) -> list[Path]:
                         extent=[l[0] - 0.5, l[-1] + 0.5, k[0] - 0.5, k[-1] + 0.5], vmin=-100, vmax=0)
     axes[1].set_xlabel("l (order across, t)")
     axes[1].set_ylabel("k (order along, s)")
-    axes[1].set_title(f"{leaf.name}: log-thickness cosine spectrum (dB), {f.nonzeros()} of {f.coefficients.size} nonzero")
+    axes[1].set_title(f"{leaf.name}: log-thickness cosine spectrum (dB)\n{f.nonzeros()} of {f.coefficients.size} nonzero")
     fig.colorbar(im, ax=axes[1], label="power (dB)")
     return [save_figure(fig, directory / f"{tag}thickness_map.png")]
 
@@ -328,7 +345,7 @@ def figures(model, directory) -> list[Path]:
             ax.set_xlabel("l (omega order)")
             ax.set_ylabel("k (u = 2 eta order)")
             nz = f.nonzeros()
-            ax.set_title(f"{side} power spectrum (dB), {nz} of {f.coefficients.size} nonzero")
+            ax.set_title(f"{side} power spectrum (dB)\n{nz} of {f.coefficients.size} nonzero")
             fig.colorbar(im, ax=ax, label=f"{side} power (dB)")
         out.append(save_figure(fig, directory / f"{tag}power_spectrum.png"))
         # samples, their reconstruction and its error (the figures of the source thesis, docs/method.md)
@@ -396,7 +413,8 @@ def figures(model, directory) -> list[Path]:
     per_face = med.point_data["thickness"][med.faces].mean(axis=1)
     tri.set_array(per_face)
     tri.set_clim(float(per_face.min()), float(per_face.max()))  # else the limits stay those of the heights
-    fig.colorbar(tri, ax=ax, shrink=0.7, label="thickness (mm)")
+    # padded: the 3-D axes' z label lies outside the box the layout makes room for
+    fig.colorbar(tri, ax=ax, shrink=0.7, pad=0.1, label="thickness (mm)")
     ax.view_init(35, -60)
     ax.set(xlabel="x (mm)", ylabel="y (mm)", zlabel="z (mm, to the atrium)")
     ax.set_title("medial surface, thickness (valve frame)")

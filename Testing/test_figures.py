@@ -109,6 +109,35 @@ def test_every_figure_states_its_facts_and_shows_something(request, source, name
             assert panel["xlabel"] and panel["ylabel"], name
     assert len(ranges) == sum(c["colorbar"] for p in facts["panels"] for c in p["colour"]) or name in (
         "reconstruction_error.png",)  # measured and model share a quantity (and a range)
+    # titles and axis labels clear of the colour bars (their ticks and labels) and inside the image
+    width, height = facts["size_px"]
+    for panel in facts["panels"]:
+        for label, (x0, y0, x1, y1) in panel["label_boxes_px"].items():
+            assert x0 >= 0 and y0 >= 0 and x1 <= width and y1 <= height, (name, panel["title"], label)
+            for b0, c0, b1, c1 in facts["colour_bar_boxes_px"]:
+                assert min(x1, b1) <= max(x0, b0) or min(y1, c1) <= max(y0, c0), (name, panel["title"], label)
+
+
+def test_facts_catch_a_label_under_a_colour_bar(tmp_path):
+    """The label and colour-bar boxes the facts carry find an axis label moved over the
+    neighbouring panel's colour bar, and see it clear where the layout put it."""
+    plt = pyplot()
+    boxes = {}
+    for moved in (False, True):
+        fig, axes = plt.subplots(1, 2, figsize=(8, 3))  # no layout engine to make room again
+        im = axes[0].pcolormesh(np.arange(12.0).reshape(3, 4))
+        fig.colorbar(im, ax=axes[0], label="thickness (mm)")
+        axes[1].plot([0.0, 1.0])
+        axes[1].set_ylabel("height (mm)")
+        if moved:  # left by a quarter of its panel: over the colour bar beside it
+            axes[1].yaxis.set_label_coords(-0.25, 0.5)
+        facts, _, _ = read_png(save_figure(fig, tmp_path / "labels.png"))
+        (bar,) = facts["colour_bar_boxes_px"]
+        boxes[moved] = facts["panels"][1]["label_boxes_px"]["ylabel"], bar
+    (label, bar), (moved_label, moved_bar) = boxes[False], boxes[True]
+    assert label[0] > bar[2]  # clear, to the right of the bar's tick labels
+    assert moved_label[0] < moved_bar[2] and moved_label[2] > moved_bar[0]  # across it
+    assert moved_label[1] < moved_bar[3] and moved_label[3] > moved_bar[1]
 
 
 def test_facts_catch_colour_limits_of_the_wrong_field(tmp_path):
@@ -180,7 +209,7 @@ def test_power_spectra_show_every_mode_of_each_side(whole):
     for panel, side in zip(facts["panels"], ("atrial", "ventricular"), strict=True):
         f = getattr(leaf, side)
         k, l = f.mode_numbers()
-        assert panel["title"] == f"{side} power spectrum (dB), {f.nonzeros()} of {f.coefficients.size} nonzero"
+        assert panel["title"] == f"{side} power spectrum (dB)\n{f.nonzeros()} of {f.coefficients.size} nonzero"
         assert panel["xlim"] == pytest.approx([l[0] - 0.5, l[-1] + 0.5])
         assert panel["ylim"] == pytest.approx([k[0] - 0.5, k[-1] + 0.5])
         (c,) = panel["colour"]
