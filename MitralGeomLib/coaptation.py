@@ -593,7 +593,7 @@ def _along_the_band(base: np.ndarray, margin: np.ndarray, up: np.ndarray, step_m
     behind = np.clip(np.arange(len(rail)) - half, 0, len(rail) - 1)
     tangents = rail[ahead] - rail[behind]
     tangents /= np.maximum(np.linalg.norm(tangents, axis=1, keepdims=True), 1e-12)
-    foot = int(cKDTree(rail).query(last)[1])
+    foot = int(np.argmin(np.linalg.norm(rail - last, axis=1)))
     if tangents[foot] @ u <= 0.0:
         return base
 
@@ -666,11 +666,12 @@ def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, rim: np.nda
             continue
         corner = rim[-1] if last else rim[0]
         b, m = (base, margin) if last else (base[::-1], margin[::-1])
+        # each column's distance along the rim from the run's end
+        back = np.abs(along_rim[[f[0] for f in cs]] - along_rim[cs[-1][0]])
         # (m may carry a point added at the other end, at its start: its last points are cs's)
         if any(f[6] for f in run):
-            back = np.abs(along_rim[[f[0] for f in cs[::-1]]] - along_rim[cs[-1][0]])
             unsure = [k for k in range(min(len(cs), len(m)) - 1)
-                      if back[k] <= 2.0 * thickness_mm and not cs[-1 - k][6]]
+                      if back[-1 - k] <= 2.0 * thickness_mm and not cs[-1 - k][6]]
             m = np.delete(m, [len(m) - 1 - k for k in unsure], axis=0)
         m, reach = _straight_on(m, corner, 0.0, 2.0 * thickness_mm)
         b, added = _straight_on(b, corner, 2.0 * thickness_mm, 4.0 * thickness_mm)
@@ -678,7 +679,6 @@ def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, rim: np.nda
             # the band's up direction: from margin to base over the columns two to three
             # thicknesses from the run's end (about where the base line's last point kept
             # lies), the taller bands counting more
-            back = np.abs(along_rim[[f[0] for f in cs]] - along_rim[cs[-1][0]])
             over = (back >= 2.0 * thickness_mm) & (back <= 3.0 * thickness_mm)
             up = np.sum([f[1] - f[2] for f, k in zip(cs, over, strict=True) if k] or [f[1] - f[2] for f in cs], axis=0)
             kept = len(b) - 1

@@ -55,10 +55,13 @@ def figure_facts(fig, dpi: float) -> dict:
     width, height = fig.get_size_inches() * dpi
     renderer = fig.canvas.get_renderer()
 
-    def pixel_box(bbox) -> list[int]:
-        # via figure fractions: the boxes were drawn at the saved dpi, not the figure's own
-        f = bbox.transformed(fig.transFigure.inverted())
+    def pixel_box(f) -> list[int]:
+        """A box in figure fractions in the saved image's pixels (left, top, right, bottom)."""
         return [round(f.x0 * width), round((1 - f.y1) * height), round(f.x1 * width), round((1 - f.y0) * height)]
+
+    def drawn_box(bbox) -> list[int]:
+        # via figure fractions: the boxes were drawn at the saved dpi, not the figure's own
+        return pixel_box(bbox.transformed(fig.transFigure.inverted()))
 
     panels = []
     for ax in fig.axes:
@@ -67,23 +70,21 @@ def figure_facts(fig, dpi: float) -> dict:
         labels = {"title": ax.title, "xlabel": ax.xaxis.label, "ylabel": ax.yaxis.label}
         if hasattr(ax, "zaxis"):
             labels["zlabel"] = ax.zaxis.label
-        box = ax.get_position()
         legend = ax.get_legend()
         panel = {"title": ax.get_title(), "xlabel": ax.get_xlabel(), "ylabel": ax.get_ylabel(),
                  "xlim": [float(v) for v in ax.get_xlim()], "ylim": [float(v) for v in ax.get_ylim()],
-                 "bbox_px": [round(box.x0 * width), round((1 - box.y1) * height), round(box.x1 * width),
-                             round((1 - box.y0) * height)],
-                 "label_boxes_px": {k: pixel_box(t.get_window_extent(renderer)) for k, t in labels.items()
+                 "bbox_px": pixel_box(ax.get_position()),
+                 "label_boxes_px": {k: drawn_box(t.get_window_extent(renderer)) for k, t in labels.items()
                                     if t.get_visible() and t.get_text()},
                  "texts": [t.get_text() for t in ax.texts],
                  "legend": [t.get_text() for t in legend.get_texts()] if legend is not None else [],
                  "colour": [_colour_scale(m, getattr(m, "colorbar", None)) for m in (*ax.collections, *ax.images)
                             if isinstance(m, ScalarMappable) and m.get_array() is not None]}
-        if hasattr(ax, "get_zlabel"):
-            panel["zlabel"] = ax.get_zlabel()
+        if "zlabel" in labels:
+            panel["zlabel"] = labels["zlabel"].get_text()
         panels.append(panel)
     sup = getattr(fig, "_suptitle", None)
-    colour_bars = [pixel_box(bar.ax.get_tightbbox(renderer)) for bar in bars.values()]
+    colour_bars = [drawn_box(bar.ax.get_tightbbox(renderer)) for bar in bars.values()]
     title = sup.get_text() if sup is not None and sup.get_text() else " | ".join(p["title"] for p in panels if p["title"])
     return {"title": title, "size_px": [round(width), round(height)], "panels": panels,
             "colour_bar_boxes_px": colour_bars}

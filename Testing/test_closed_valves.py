@@ -290,7 +290,7 @@ def _label_ring(image, axes, label: int = 1, bins: int = 90) -> np.ndarray:
 
 
 @pytest.mark.parametrize("sample", ["008_00_gt", "008_00_pred"])
-def test_shipped_3d_tee_sample_over_charts(sample):
+def test_shipped_3d_tee_sample_over_charts(sample, tee_sample):
     """The shipped closed valve, 3-D TEE label maps at 0.5 mm (the manual segmentation and
     a neural network's): the self-check passes, the thickness agrees with a direct measure
     on the label map (twice the distance transform on the leaflets' ridge voxels) within a
@@ -300,9 +300,8 @@ def test_shipped_3d_tee_sample_over_charts(sample):
 
     from MitralGeomLib.measures import polyline_length
 
-    image = imaging.read_image(mg.sample_data_path(f"mvtool_3dtee/{sample}.nii.gz"))
+    image, model = tee_sample(sample)
     names = {"anterior": 2, "posterior": 3}
-    model = mg.analyze(imaging.label_surfaces(image, names))
     print("\n3-D TEE sample, self-check:", {n: {k: round(v, 3) for k, v in q.items()} for n, q in model.quality.items()})
     assert model.warnings == []
     labels = sitk.GetArrayFromImage(image)

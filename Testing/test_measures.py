@@ -407,7 +407,7 @@ def test_base_line_carried_on_along_a_curving_band():
     the band, not off it on a straight line: a band on a cylinder of radius 10 mm, 2 mm
     high, its contact ending 0.5 mm from each corner; the base line carried on keeps to the
     cylinder and 2 mm above the margin, up to the plane the straight line stops at."""
-    from MitralGeomLib.coaptation import _straight_on, _to_commissures
+    from MitralGeomLib.coaptation import _along_the_band, _straight_on, _to_commissures
 
     R, thick = 10.0, 1.0
     angle = np.linspace(0.0, 3.0, 121)  # 30 mm of free edge, columns 0.25 mm apart
@@ -437,8 +437,6 @@ def test_base_line_carried_on_along_a_curving_band():
     # on tighter bends too (the band turning 20-30 deg over the stretch carried on): on the
     # band, and up to that plane (running on only a thickness past it, the line had
     # stopped up to 1 mm short)
-    from MitralGeomLib.coaptation import _along_the_band
-
     for radius, thick_mm in ((8.0, 1.5), (6.0, 1.5), (8.0, 2.0)):
         a = np.linspace(0.0, 30.0 / radius, 121)
         margin = _on_cylinder(radius, a, -1.0)
@@ -1162,12 +1160,10 @@ def test_every_metric_has_a_unit_and_the_report_shows_scallops(closed_valve, tmp
     assert poly.GetPointData().GetArray("scallop") is not None
 
 
-def test_mvtool_sample_every_quantity_physiological():
+def test_mvtool_sample_every_quantity_physiological(tee_sample):
     """The shipped closed 3-D TEE valve: every quantity present, finite, in range."""
-    from MitralGeomLib import imaging
-
-    path = _sample("mvtool_3dtee/008_00_gt.nii.gz")
-    model = mg.analyze(imaging.label_surfaces(imaging.read_image(path), {"anterior": 2, "posterior": 3}))
+    _sample("mvtool_3dtee/008_00_gt.nii.gz")
+    _, model = tee_sample("008_00_gt")
     got = model.measurements()
     pre = "Coaptation anterior - posterior"
     ranges = {
@@ -1207,17 +1203,16 @@ def test_mvtool_sample_every_quantity_physiological():
 
 
 @pytest.mark.parametrize("sample", ["008_00_gt", "008_00_pred"])
-def test_coaptation_lines_on_the_3d_tee_samples_run_unbroken(sample):
+def test_coaptation_lines_on_the_3d_tee_samples_run_unbroken(sample, tee_sample):
     """On a real valve's modelled sides (the shipped 3-D TEE label maps, manual and a
     neural network's) the base line carried on to the commissures follows the free edge
     without jumps: no step along it longer than 0.5 mm (its found points lie up to 0.28 mm
     apart). Found by closest points on the margin, the carried stretch jumped 1.8 mm
     where the network's free edge curls; carried on straight, it was one step of 3.6 mm."""
-    from MitralGeomLib import imaging
     from MitralGeomLib.valve_measures import valve_coaptation
 
-    path = _sample(f"mvtool_3dtee/{sample}.nii.gz")
-    model = mg.analyze(imaging.label_surfaces(imaging.read_image(path), {"anterior": 2, "posterior": 3}))
+    _sample(f"mvtool_3dtee/{sample}.nii.gz")
+    _, model = tee_sample(sample)
     rows, lines = valve_coaptation(model)
     assert rows["Coaptation anterior - posterior base line extrapolated length"] > 0.5  # carried on somewhere
     for run in lines[("anterior", "posterior")].base_runs:
