@@ -45,6 +45,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import InputError, MitralGeomError
+from .markups import read_text
 from .mesh import Mesh
 
 COMPONENTS = ("cos2a", "sin2a")
@@ -134,8 +135,7 @@ def fibres_from_mesh(mesh: Mesh, array: str | None = None, splay_array: str | No
 
 
 def _read_csv(path: Path) -> FibreInput:
-    with open(path, newline="") as fh:
-        rows = [r for r in csv.reader(fh) if r and not r[0].lstrip().startswith("#")]
+    rows = [r for r in csv.reader(read_text(path).splitlines()) if r and not r[0].lstrip().startswith("#")]
     if not rows:
         raise InputError(f"{str(path)!r} is empty; a fibre CSV holds x,y,z,dx,dy,dz[,splay_deg] per row.")
     head = [c.strip().lower() for c in rows[0]]

@@ -29,9 +29,10 @@ _RAS_LPS = np.array([-1.0, -1.0, 1.0])
 
 
 def _read_json(path: Path) -> list[tuple[str, np.ndarray]]:
+    text = read_text(path)
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
+        doc = json.loads(text)
+    except ValueError as exc:
         raise InputError(f"{str(path)!r} is not a readable markups JSON file ({exc}).") from None
     marks = doc.get("markups") if isinstance(doc, dict) else None
     if not marks:
@@ -55,11 +56,21 @@ def _read_json(path: Path) -> list[tuple[str, np.ndarray]]:
     return out
 
 
-def _read_csv(path: Path) -> list[tuple[str, np.ndarray]]:
+def read_text(path: Path) -> str:
+    """A text file read as UTF-8, with or without a byte-order mark (spreadsheet programs
+    save "CSV UTF-8" with one before the header); an `InputError` saying what to do for a
+    file in another encoding or one that cannot be read."""
     try:
-        lines = path.read_text(encoding="utf-8").splitlines()
+        return Path(path).read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{str(path)!r} is not UTF-8 text ({exc.reason} at byte {exc.start}); save it as "
+                         "UTF-8 (\"CSV UTF-8\" in spreadsheet programs).") from None
     except OSError as exc:
         raise InputError(f"cannot read {str(path)!r}: {exc}") from None
+
+
+def _read_csv(path: Path) -> list[tuple[str, np.ndarray]]:
+    lines = read_text(path).splitlines()
     rows = [r for r in csv.reader(lines) if r and not r[0].startswith("#")]
     if not rows:
         raise InputError(f"{str(path)!r} is empty.")

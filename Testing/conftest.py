@@ -1,3 +1,4 @@
+import locale
 from pathlib import Path
 
 import numpy as np
@@ -8,6 +9,18 @@ import MitralGeomLib as mg
 ROOT = Path(__file__).resolve().parents[1]
 #: Leaflets given apart, each modelled over a chart of its own (default chart settings).
 CHART = mg.Settings(leaflet_model="chart")
+
+
+@pytest.fixture(autouse=True)
+def _process_locale_kept():
+    """Each test leaves the process' locale as it found it. A C library that sets it (GDCM's
+    DICOM writer sets "C") changes what every later text file and subprocess output is
+    decoded with, in the tests that follow in the same process, and in a user's session when
+    the library does it: the library must not, and a test that makes it happen puts it back."""
+    before = locale.setlocale(locale.LC_ALL)
+    yield
+    after = locale.setlocale(locale.LC_ALL)
+    assert after == before, f"the process' locale was changed from {before!r} to {after!r}"
 
 
 def read_png(path):

@@ -121,6 +121,7 @@ def test_batch_workers_after_a_report_in_the_same_process(inputs, tmp_path):
     """)
     (tmp_path / "report").mkdir()
     (tmp_path / "run.py").write_text(script, encoding="utf-8")
-    done = subprocess.run([sys.executable, str(tmp_path / "run.py")], capture_output=True, text=True, timeout=300)
+    done = subprocess.run([sys.executable, str(tmp_path / "run.py")], capture_output=True, encoding="utf-8",
+                          errors="replace", timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     assert len(list((tmp_path / "out").glob("*/model.json"))) == 2

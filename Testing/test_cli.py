@@ -30,5 +30,5 @@ def test_bad_input_exits_2_with_message(tmp_path, capsys):
 
 
 def test_module_entry_point_runs():
-    r = subprocess.run([sys.executable, "-m", "MitralGeomLib", "--version"], capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-m", "MitralGeomLib", "--version"], capture_output=True, encoding="utf-8")
     assert r.returncode == 0 and "MitralGeom" in r.stdout

@@ -253,6 +253,13 @@ def test_fibre_files_read_back(tmp_path, open_model):
     rows = np.hstack([fib.points[:50], fib.directions[:50]])
     (tmp_path / "plain.csv").write_text("\n".join(",".join(map(str, r)) for r in rows), encoding="utf-8")
     assert np.allclose(read_fibres(tmp_path / "plain.csv").directions, fib.directions[:50], atol=1e-12)
+    # saved by a spreadsheet program as "CSV UTF-8": a byte-order mark before the header
+    text = (tmp_path / "fibres.csv").read_text(encoding="utf-8")
+    (tmp_path / "sheet.csv").write_text(text, encoding="utf-8-sig")
+    assert np.allclose(read_fibres(tmp_path / "sheet.csv").directions, fib.directions, atol=1e-8)
+    (tmp_path / "latin.csv").write_bytes(("# splay in \u00b0\n" + text).encode("cp1252"))
+    with pytest.raises(mg.InputError, match="not UTF-8 text"):
+        read_fibres(tmp_path / "latin.csv")
     # a mesh with a vector point-data array (vertices not on the leaflet's sides dropped by the phantom)
     mesh = ph.mesh.copy()
     region = ph.truth.vertex_region

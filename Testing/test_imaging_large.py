@@ -1,6 +1,7 @@
 """Large volumes through the image chain: read slab by slab, cropped to the valve, filtered
 by bricks; the result must be the whole-volume filters' mask and surface."""
 
+import locale
 import os
 import threading
 
@@ -126,7 +127,7 @@ def test_file_read_slab_by_slab_as_in_memory(large_case):
     assert np.array_equal(part.slab(30, 40), view[54:61, 310:401, 401:501])  # clipped at its end
 
 
-def test_slice_stack_and_dicom_series_read_slab_by_slab(tmp_path):
+def test_slice_stack_and_dicom_series_read_slab_by_slab(tmp_path, request):
     arr = (np.random.default_rng(0).random((9, 20, 30)) * 1000).astype(np.int16)
     (tmp_path / "tif").mkdir()
     for z in range(arr.shape[0]):
@@ -140,6 +141,10 @@ def test_slice_stack_and_dicom_series_read_slab_by_slab(tmp_path):
     writer = sitk.ImageFileWriter()
     writer.KeepOriginalImageUIDOn()
     d = np.array(img.GetDirection()).reshape(3, 3)
+    # GDCM's DICOM writer sets the process' locale to "C" (text I/O then defaults to ASCII
+    # for every test that follows in this process): put it back when done
+    saved_locale = locale.setlocale(locale.LC_ALL)
+    request.addfinalizer(lambda: locale.setlocale(locale.LC_ALL, saved_locale))
     for z in range(arr.shape[0]):
         sl = img[:, :, z]
         for tag, value in (("0020|0032", "\\".join(f"{v:.6f}" for v in img.TransformIndexToPhysicalPoint((0, 0, z)))),

@@ -238,6 +238,16 @@ def test_markups_round_trip_and_coordinate_systems(tmp_path):
             markups.read_curve(tmp_path / "bad.csv")
     with pytest.raises(mg.InputError, match="no file"):
         markups.read_curve(tmp_path / "missing.mrk.json")
+    # saved by a spreadsheet program as "CSV UTF-8" (a byte-order mark before the header) and
+    # a .mrk.json with one: read as they are; a file in another encoding: refused, with what to do
+    (tmp_path / "sheet.csv").write_text("# annulus, 0.5\u00b0 steps\nx,y,z\n" + "".join(f"{x},{y},{z}\n" for x, y, z in ring),
+                                        encoding="utf-8-sig")
+    assert np.allclose(markups.read_curve(tmp_path / "sheet.csv"), ring)
+    (tmp_path / "bom.mrk.json").write_text(p.read_text(encoding="utf-8"), encoding="utf-8-sig")
+    assert np.allclose(markups.read_curve(tmp_path / "bom.mrk.json"), ring)
+    (tmp_path / "cp1252.csv").write_bytes((tmp_path / "sheet.csv").read_text(encoding="utf-8-sig").encode("cp1252"))
+    with pytest.raises(mg.InputError, match="not UTF-8 text .*save it as UTF-8"):
+        markups.read_curve(tmp_path / "cp1252.csv")
 
 
 # ------------------------------------------------------------------ closed family, truth geometry

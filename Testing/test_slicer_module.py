@@ -33,7 +33,8 @@ if __name__ != "__main__":
     def _run_flow(flow):
         env = dict(os.environ, MPLBACKEND="Agg", MITRALGEOM_SLICER_HARNESS=str(HARNESS))
         env.pop("SLICER_HARNESS_KEEP", None)
-        return subprocess.run([sys.executable, __file__, flow], capture_output=True, text=True, env=env, timeout=900,
+        return subprocess.run([sys.executable, __file__, flow], capture_output=True, encoding="utf-8",
+                              errors="replace", env=env, timeout=900,
                               cwd=tempfile.gettempdir())
 
     @pytest.fixture(scope="module")
