@@ -126,19 +126,31 @@ def truth_thickness_and_medial_error(model, ph, s_range=(0.05, 0.95)):
     return np.sqrt(np.mean(t_err ** 2)), np.sqrt(np.mean(m_err ** 2))
 
 
+def shipped_sample(relative: str) -> Path:
+    """A shipped sample file's path (`mg.sample_data_path`); the test is skipped where it is
+    not shipped."""
+    try:
+        path = mg.sample_data_path(relative)
+    except mg.InputError:
+        pytest.skip("sample data folder not found")
+    if not path.is_file():
+        pytest.skip(f"{path} not shipped")
+    return path
+
+
 @pytest.fixture(scope="session")
 def tee_sample():
     """``get(name)``: a shipped 3-D TEE label map ("008_00_gt", the manual segmentation;
     "008_00_pred", a neural network's) and its model from the anterior (2) and posterior
     (3) labels with default settings, made once per session (shared by several suites;
-    read-only)."""
+    read-only); the test is skipped where the sample is not shipped."""
     from MitralGeomLib import imaging
 
     made = {}
 
     def get(name: str):
         if name not in made:
-            image = imaging.read_image(mg.sample_data_path(f"mvtool_3dtee/{name}.nii.gz"))
+            image = imaging.read_image(shipped_sample(f"mvtool_3dtee/{name}.nii.gz"))
             made[name] = (image, mg.analyze(imaging.label_surfaces(image, {"anterior": 2, "posterior": 3})))
         return made[name]
 

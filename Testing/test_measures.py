@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import CHART, read_png
+from conftest import CHART, read_png, shipped_sample
 from scipy.integrate import quad
 from scipy.spatial import cKDTree
 
@@ -24,19 +24,8 @@ FAMILY = dict(closed_phantom_family())
 HALVES, QUADRANTS = ("A", "P", "AL", "PM"), ("AAL", "PAL", "APM", "PPM")
 
 
-def _sample(relative: str):
-    """A shipped sample file's path; the test is skipped where it is not shipped."""
-    try:
-        path = mg.sample_data_path(relative)
-    except mg.InputError:
-        pytest.skip("sample data folder not found")
-    if not path.is_file():
-        pytest.skip(f"{path} not shipped")
-    return path
-
-
 def _kaiser(name: str, what: str):
-    return _sample(f"kaiser_annulus/kaiser_{name}_{what}_mm.csv")
+    return shipped_sample(f"kaiser_annulus/kaiser_{name}_{what}_mm.csv")
 
 
 # ------------------------------------------------------------------ analytic ring
@@ -1172,7 +1161,6 @@ def test_every_metric_has_a_unit_and_the_report_shows_scallops(closed_valve, tmp
 
 def test_mvtool_sample_every_quantity_physiological(tee_sample):
     """The shipped closed 3-D TEE valve: every quantity present, finite, in range."""
-    _sample("mvtool_3dtee/008_00_gt.nii.gz")
     _, model = tee_sample("008_00_gt")
     got = model.measurements()
     pre = "Coaptation anterior - posterior"
@@ -1221,7 +1209,6 @@ def test_coaptation_lines_on_the_3d_tee_samples_run_unbroken(sample, tee_sample)
     where the network's free edge curls; carried on straight, it was one step of 3.6 mm."""
     from MitralGeomLib.valve_measures import valve_coaptation
 
-    _sample(f"mvtool_3dtee/{sample}.nii.gz")
     _, model = tee_sample(sample)
     rows, lines = valve_coaptation(model)
     assert rows["Coaptation anterior - posterior base line extrapolated length"] > 0.5  # carried on somewhere
