@@ -42,7 +42,9 @@ the band the lines are carried on over at the commissures),
 distance (min)" (how close the two come anywhere: for leaflets that do not touch within the
 tolerance, an open or partly open valve, the pair's only row), "... height
 (min|mean|max)" and its 10th-90th percentiles, the height being SlicerHeart's: from points
-evenly spaced along the base line the distance to the closest point of the margin line.
+evenly spaced along the base line the distance to the closest point of the margin line;
+"... height uncertainty" how far the base line, and so each height, may be off for the
+modelled sides' own error (`height_uncertainty`).
 Where a third leaflet meets a pair (the centre of a three-leaflet valve) the two part side
 by side, the gap growing faster across the columns than up them (`_across`); the columns
 there may enter the contact from the side, their base points far down the band: those
@@ -331,7 +333,8 @@ def _gaps(points: np.ndarray, normals: np.ndarray, other, reach: float) -> tuple
     return out, plain
 
 
-def _parting(ell: np.ndarray, gap: np.ndarray, k0: int, k1: int, tolerance_mm: float, square_mm: float) -> float:
+def _parting(ell: np.ndarray, gap: np.ndarray, k0: int, k1: int, tolerance_mm: float,
+             square_mm: float) -> tuple[float, float]:
     """Arc length along a column where its contact with the neighbour begins, the column
     touching over rows k0..k1 (gaps within the tolerance).
 
@@ -344,6 +347,11 @@ def _parting(ell: np.ndarray, gap: np.ndarray, k0: int, k1: int, tolerance_mm: f
     square law: about half a thickness, the crest they part over being about a thickness
     round), and the base put where it reaches zero. A plain threshold would put it too
     high by the square root of tolerance x crest radius.
+
+    Also the rate the square root of the gap grows at there (the fitted slope, per
+    square-root millimetre: the gap is (rate x distance)^2 above the base), NaN where
+    too few rows lie in that range to fit it (the base is then the contact's first row).
+    An error e of the gap moves the base by about sqrt(e) / rate.
     """
     floor = float(np.median(gap[k0:k1 + 1]))
     excess = gap - floor
@@ -356,12 +364,12 @@ def _parting(ell: np.ndarray, gap: np.ndarray, k0: int, k1: int, tolerance_mm: f
             break
         ks.append(k)
     if len(ks) < 3:
-        return float(ell[k0])
+        return float(ell[k0]), float("nan")
     ks = np.array(ks)
     slope, icpt = np.polyfit(ell[ks], np.sqrt(excess[ks]), 1)
     if slope >= 0:  # the gap does not close towards the contact
-        return float(ell[k0])
-    return float(np.clip(-icpt / slope, ell[ks.min()], ell[k1]))
+        return float(ell[k0]), float("nan")
+    return float(np.clip(-icpt / slope, ell[ks.min()], ell[k1])), float(-slope)
 
 
 def _across(pts: np.ndarray, gap: np.ndarray, k: int, j: int, u: np.ndarray) -> bool:
@@ -400,7 +408,8 @@ def _contact_columns(leaf: dict, other, tolerance_mm: float, anchor_mm: float | 
     margin is where the rounding starts, half a thickness above it (`_rim_margins`). Per
     column also its direction at the base (towards the free edge), whether, half a
     thickness above the base, the gap grows faster across the column than up it
-    (`_across`: parting side by side), and whether its contact reaches the free edge's rim.
+    (`_across`: parting side by side), whether its contact reaches the free edge's rim, and
+    the rate the gap grows at above the base (`_parting`; NaN where not fitted).
     With ``anchor_mm`` only runs of touching rows that come within it somewhere count (see
     `coaptation_pair`).
     """
@@ -458,7 +467,7 @@ def _contact_columns(leaf: dict, other, tolerance_mm: float, anchor_mm: float | 
         at_rim = has_rim and k1 >= rows - 2
         if k1 == k0 and not at_rim:
             continue
-        start = _parting(ell, plain[:, j], k0, k1, tolerance_mm, 0.5 * float(thick[k0, j]))
+        start, rate = _parting(ell, plain[:, j], k0, k1, tolerance_mm, 0.5 * float(thick[k0, j]))
         p, stop = col[k1], ell[k1]
         if at_rim:  # the rim row: the tip of the rounded edge; its rounding starts half a thickness above
             k1 = rows - 1
@@ -476,7 +485,8 @@ def _contact_columns(leaf: dict, other, tolerance_mm: float, anchor_mm: float | 
         u = u / max(np.linalg.norm(u), 1e-12)
         # half a thickness above the base, on the crest the columns part over
         kq = int(np.clip(np.searchsorted(ell, start - 0.5 * float(thick[k, j])), 1, rows - 2))
-        found.append((j, b, p, float(np.median(plain[k0:k1 + 1, j])), u, _across(pts, plain, kq, j, u), at_rim))
+        found.append((j, b, p, float(np.median(plain[k0:k1 + 1, j])), u, _across(pts, plain, kq, j, u), at_rim,
+                      rate))
         # the column from base to margin, at fixed fractions of its length
         u = start + np.linspace(0.0, 1.0, 17) * (stop - start)
         strips.append((j, np.stack([np.interp(u, ell, col[:, q]) for q in range(3)], 1)))
@@ -724,7 +734,9 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
     "notch" (the base points where the columns part over the crest, not side by side:
     `_across`; `_despiked`), "heights" (mm, at points 0.1 mm apart along the base line)
     and "gap" (mm, the median over the touching columns of the gap the sides keep where
-    they touch).
+    they touch), "parting_rate" (1/sqrt(mm), the median over the columns of the base line
+    of the rate the gap grows at above the base, `_parting`; NaN where none was fitted)
+    and "thickness" (mm, the first leaflet's median).
     """
     from .closest import SurfaceLocator
 
@@ -778,7 +790,15 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
             "notch": _despiked(np.array([f[1] for f in over_crest if not f[5]]).reshape(-1, 3)),
             "base_runs": base_runs, "margin_runs": margin_runs, "carried": carried,
             "heights": heights,
-            "gap": float(np.median([f[3] for f in found]))}
+            "gap": float(np.median([f[3] for f in found])), "parting_rate": _median_rate(over_crest),
+            "thickness": thick}
+
+
+def _median_rate(columns: list) -> float:
+    """The median of the touching ``columns``' parting rates (`_parting`), NaN if none was fitted."""
+    rates = np.array([f[7] for f in columns], float)
+    rates = rates[np.isfinite(rates)]
+    return float(np.median(rates)) if len(rates) else float("nan")
 
 
 def closest_distance(first: dict, second: dict, candidates: int = 256, near_mm: float = 5.0) -> float:
@@ -817,15 +837,40 @@ def _densify(curve: np.ndarray, step: float) -> np.ndarray:
     return at_fractions(curve, np.linspace(0.0, 1.0, max(2, int(np.ceil(length / step)) + 1)))
 
 
+def height_uncertainty(first_error_mm: float, second_error_mm: float, parting_rate: float,
+                       tolerance_mm: float, thickness_mm: float) -> float:
+    """How far (mm) the coaptation base line, and with it each height, may lie from the true
+    one, given how far each leaflet's modelled sides may lie from the true sides.
+
+    The leaflets part at a grazing angle: above the base the gap grows as (rate x
+    distance)^2 (`_parting`; on the phantoms the rate is about 0.4 per square-root
+    millimetre, the gap reaching half a millimetre some 2 mm up), so an error e of the
+    gap moves the base by sqrt(e) / rate: 0.03 mm of error in the sides, 0.4 mm along the
+    band. The gap's error is up to the two sides' errors together (a model rounding both
+    leaflets' crests alike moves both sides away from each other there: the errors add).
+    That holds for errors up to about a fifth of the contact tolerance (which is at least
+    twice the sides' 95th percentile error); beyond, the fit loses the rows near the base
+    and the base moves further. Where no column's parting was fitted the base is where the gap comes within the
+    tolerance: two sheets parting over a crest of radius R (about half a thickness) are
+    that far apart sqrt(2 R tolerance) above where they part."""
+    if not np.isfinite(parting_rate) or parting_rate <= 0:
+        return float(np.sqrt(thickness_mm * tolerance_mm))
+    return float(np.sqrt(first_error_mm + second_error_mm) / parting_rate)
+
+
 def coaptation_measurements(surfaces: dict, grids: dict, pairs, tolerance_mm: float, lines: dict | None = None,
-                            cache: dict | None = None, anchor_mm: float | None = None) -> dict:
+                            cache: dict | None = None, anchor_mm: float | None = None,
+                            side_error_mm: dict | None = None) -> dict:
     """SlicerHeart's coaptation metrics for each leaflet pair (mm, mm*mm), see the module
     docstring; ``surfaces`` / ``grids`` per leaflet name as `coaptation_pair` takes them.
     ``lines``, when given, receives {(L1, L2): `CoaptationLines`} ((K, 3)
     mm; the notch: `coaptation_pair`'s).
     ``cache``: a dict kept between calls on the same surfaces (with other tolerances):
     the leaflets' solids, locators, free-edge rims and gaps are found once.
-    ``anchor_mm``: see `coaptation_pair`."""
+    ``anchor_mm``: see `coaptation_pair`.
+    ``side_error_mm``: per leaflet name, how far (mm) its modelled sides may lie from the
+    true ones (a model's mean distance from its input); given, each touching pair also
+    has "... height uncertainty" (`height_uncertainty`)."""
     out = {}
     leaves = cache if cache is not None else {}
     for n1, n2 in pairs:
@@ -850,6 +895,10 @@ def coaptation_measurements(surfaces: dict, grids: dict, pairs, tolerance_mm: fl
         out[f"{pre} margin line length"] = sum(polyline_length(m, closed=False) for m in got["margin_runs"])
         out[f"{pre} base line extrapolated length"] = got["carried"]
         out[f"{pre} leaflet distance (median)"] = got["gap"]
+        if side_error_mm is not None:
+            out[f"{pre} height uncertainty"] = height_uncertainty(side_error_mm[n1], side_error_mm[n2],
+                                                                  got["parting_rate"], tolerance_mm,
+                                                                  got["thickness"])
         h = got["heights"]
         for stat in ("min", "mean", "max"):
             out[f"{pre} height ({stat})"] = float(getattr(np, stat)(h))

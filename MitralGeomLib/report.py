@@ -284,9 +284,13 @@ def coaptation_figure(plt, model, directory: Path) -> Path | None:
             deep = notch[np.argmin(notch[:, 2])]
             for ax, j in ((plan, 1), (side, 2)):
                 ax.plot(deep[0], deep[j], "kv", ms=7, label="notch (tenting height)")
+        # the heights as good as the base line, for the model's own error
+        within = coapt.get(f"{pre} height uncertainty")
         title = (f"coaptation: base line {coapt[f'{pre} base line length']:.1f} mm "
                  f"({coapt[f'{pre} base line extrapolated length']:.1f} carried on to the commissures), "
-                 f"mean height {coapt[f'{pre} height (mean)']:.2f} mm, area {coapt[f'{pre} area (3D)']:.1f} mm^2")
+                 f"mean height {coapt[f'{pre} height (mean)']:.2f} mm"
+                 f"{'' if within is None else f' (heights to ±{within:.2f} mm)'}, "
+                 f"area {coapt[f'{pre} area (3D)']:.1f} mm^2")
     else:
         sides = [np.vstack([surf[f"{n}/atrial"].points, surf[f"{n}/ventricular"].points]) for n in names]
         d, i = cKDTree(sides[1]).query(sides[0])

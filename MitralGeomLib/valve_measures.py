@@ -281,8 +281,10 @@ def leaflet_coaptation(model, thickness_mm: float) -> tuple[dict, dict]:
     but only along columns that come within the model's own tolerance somewhere: that
     bridges a slit but not a coaptation gap, and leaflets that stand apart everywhere (an
     open or partly open valve) do not touch (the pair's row "... leaflet distance (min)"
-    says how far apart they come). The table says which tolerance was used, and per pair
-    the median gap the sides keep where they touch.
+    says how far apart they come). The table says which tolerance was used, per pair
+    the median gap the sides keep where they touch, and how far the base line and the
+    heights may be off for the model's own error (its mean distance from the input,
+    "... height uncertainty").
     """
     memo = model.__dict__.setdefault("_coaptation", {})
     key = float(thickness_mm)
@@ -304,6 +306,10 @@ def _leaflet_coaptation(model, thickness_mm: float) -> tuple[dict, dict]:
     tolerances = [contact_tolerance(thickness_mm, p95)]
     if thickness_mm > tolerances[0]:
         tolerances.append(thickness_mm)
+    # how far each leaflet's modelled sides may lie from the true ones: the base line's
+    # uncertainty follows from it (`coaptation.height_uncertainty`)
+    errors = {n: model.quality.get(n, {}).get("reconstruction_mean_mm") for n in charts}
+    errors = errors if all(e is not None for e in errors.values()) else None
     found, cache = [], {}
     for tol in tolerances:
         got_lines = {}
@@ -311,7 +317,8 @@ def _leaflet_coaptation(model, thickness_mm: float) -> tuple[dict, dict]:
         # leaflets nowhere come that close (a central coaptation gap, an open or partly
         # open valve) the thickness would bridge a real gap
         got = coaptation_measurements(sides, grids, _neighbours(charts), tol, got_lines, cache,
-                                      anchor_mm=tolerances[0] if tol > tolerances[0] else None)
+                                      anchor_mm=tolerances[0] if tol > tolerances[0] else None,
+                                      side_error_mm=errors)
         found.append((tol, got, got_lines))
     gaps = [v for k, v in found[-1][1].items() if k.endswith("leaflet distance (median)")]
     # A slit: within a thickness the sides keep a gap, and within the model's tolerance they

@@ -325,10 +325,10 @@ def test_tenting_and_billow_against_the_flat_phantom():
 
 def _columns(js, base_z, margin_z, at_rim, step=0.25):
     """Touching columns as `coaptation._contact_columns` lists them (column, base point,
-    margin point, gap, direction, across, at_rim): column j at x = j * step mm, in the x-z
-    plane."""
+    margin point, gap, direction, across, at_rim, parting rate): column j at x = j * step
+    mm, in the x-z plane."""
     return [(int(j), np.array([j * step, 0.0, bz]), np.array([j * step, 0.0, mz]), 0.0,
-             np.array([0.0, 0.0, -1.0]), False, bool(r))
+             np.array([0.0, 0.0, -1.0]), False, bool(r), 0.4)
             for j, bz, mz, r in zip(js, base_z, margin_z, at_rim, strict=True)]
 
 
@@ -533,6 +533,42 @@ def test_coaptation_on_exact_sides_in_a_chart_models_layout(shape):
         assert abs(got[f"{pre} height ({key})"] - v) < bound, key
     if billow:  # low, as said: the bias has a sign
         assert all(got[f"{pre} height ({k})"] < stats[k] - 0.1 for k in ("mean", "max", "50th percentile"))
+
+
+def test_parting_rate_and_the_base_lines_uncertainty():
+    """Along a column the gap keeps a floor over the contact and grows as (rate x distance)^2
+    above where the sheets part: `_parting` puts the base there and measures the rate. An
+    error e of the gap above the contact (the crest modelled e too far out, or in) moves
+    the base by up to sqrt(e) / rate, the bound `height_uncertainty` states (measured 0.16
+    to 0.60 of it); the two sides' errors add; without a fitted rate the bound is the
+    threshold's."""
+    from MitralGeomLib.coaptation import _parting, height_uncertainty
+
+    ell = np.arange(0.0, 12.0001, 0.125)  # mm along the column, annulus to free edge
+    base, rate, floor, tol = 6.0, 0.4, 0.02, 0.33
+    d = np.clip(base - ell, 0.0, None)
+    k1 = len(ell) - 1
+
+    def parting(gap):  # the contact: the rows within the tolerance, as `_contact_columns` finds it
+        return _parting(ell, gap, int(np.argmax(gap <= tol)), k1, tol, 0.5)
+
+    start, got_rate = parting(floor + (rate * d) ** 2)
+    assert abs(start - base) < 0.01 and abs(got_rate - rate) < 0.005
+    # errors up to a sixth of the tolerance (the tolerance is at least twice the sides' 95th
+    # percentile error); at a third of it (0.1 mm here) the base moved 1.2 times the bound
+    for e in (0.01, 0.03, 0.05):
+        bound = height_uncertainty(e, 0.0, rate, tol, 1.0)
+        assert bound == pytest.approx(np.sqrt(e) / rate)
+        for sign in (1.0, -1.0):
+            gap = floor + np.where(d > 0, np.clip((rate * d) ** 2 + sign * e, 0.0, None), 0.0)
+            moved = parting(gap)[0] - base
+            # within the bound, and not far inside it (the bound is the scale of the shift)
+            assert 0.15 * bound < abs(moved) <= bound, (e, sign, moved, bound)
+    assert height_uncertainty(0.03, 0.04, rate, tol, 1.0) == pytest.approx(np.sqrt(0.07) / rate)
+    # too few rows above the contact to fit: the base is the contact's first row, known to
+    # the distance two sheets parting over a half-thickness crest reach the tolerance at
+    assert np.isnan(parting(np.where(d > 0.2, 1.0, floor))[1])
+    assert height_uncertainty(0.03, 0.03, float("nan"), tol, 1.2) == pytest.approx(np.sqrt(1.2 * tol))
 
 
 def test_rim_margins_square_to_the_column_and_the_rim():
@@ -853,6 +889,14 @@ def test_closed_family_analysed_coaptation_and_tenting(shape):
     # 1 mm thick) past the contact's last 0.25-0.75 mm short of the chart's edge: measured
     # 3.0-5.1 mm (4.8-5.4 before the thickness was bounded by the side-to-side distance;
     # the contact now reaches nearer the chart's edge)
+    # the heights from the 25th percentile up within the stated uncertainty, which stays
+    # small on these clean meshes (the sides 0.007 mm from the input: measured 0.24-0.45
+    # mm through the ten shapes). Not the lowest: they lie on the stretches carried on to
+    # the commissures, off by the extrapolation (above), not by the sides' error (on the
+    # flat saddle the min +0.29 mm against 0.27 stated)
+    within = got[f"{pre} height uncertainty"]
+    assert within < 0.5 and all(abs(got[k] - v) <= within for k, (v, _) in want.items()
+                                 if " height (" in k and "(min)" not in k and "(10th" not in k)
     carried = got[f"{pre} base line extrapolated length"]
     print(f"  base line extrapolated: {carried:.2f} mm")
     assert 2.5 < carried < 6.0
@@ -861,6 +905,50 @@ def test_closed_family_analysed_coaptation_and_tenting(shape):
     p95 = max(q["reconstruction_p95_mm"] for q in model.quality.values())
     assert got["Coaptation contact tolerance"] < 0.5 and got[f"{pre} leaflet distance (median)"] < p95
     assert got[f"{pre} leaflet distance (min)"] <= got[f"{pre} leaflet distance (median)"]
+
+
+#: Closed shapes at default settings from meshes as they come: (shape, triangles a leaflet,
+#: vertex noise mm, seed of the noise and the random rigid motion).
+AS_THEY_COME = {"FE resolution, 0.05 mm noise": ("default", 5000, 0.05, 7),
+                "fine, 0.1 mm noise": ("high_saddle", 8000, 0.1, 11),
+                "coarse, faceted": ("short_coaptation", 2000, 0.0, 3),
+                "coarse, large valve": ("large", 2000, 0.0, 3)}
+
+
+@pytest.mark.parametrize("case", sorted(AS_THEY_COME))
+def test_coaptation_heights_within_their_stated_uncertainty(case):
+    """Default settings (a 1.5 mm smallest feature) on meshes with noise or coarse facets:
+    the model's crest is rounder and its sides lie 0.03-0.10 mm from the input, and the
+    leaflets part at a grazing angle, so the base line moves by tenths of a millimetre
+    (measured through the ten two-leaflet shapes, each at FE resolution with 0.05 mm
+    noise, finer with 0.1 mm and coarse, faceted: mean heights -0.10 to +0.40 mm, single
+    statistics up to 1.06 mm off). "... height uncertainty" (`coaptation.height_uncertainty`:
+    the sides' error carried through the square law the gap opens by) says how far: every
+    height statistic (at most 0.88 of it) and the base line's median distance from the
+    band's true top within it. It grows with the model's error: measured 0.54-1.92 mm on
+    these thirty, 0.24-0.45 on the clean fine meshes."""
+    from MitralGeomLib.phantom_closed import resolution_for
+    from MitralGeomLib.valve_measures import valve_coaptation
+
+    shape, triangles, noise, seed = AS_THEY_COME[case]
+    ph = make_closed_phantom(FAMILY[shape], noise_mm=noise, transform="random", seed=seed,
+                             **resolution_for(triangles))
+    model = mg.analyze(ph.leaflets, CHART)
+    got, lines = valve_coaptation(model)
+    pre = "Coaptation anterior - posterior"
+    band = _band_truth(ph.truth.leaflets["anterior"])
+    h = band["heights"]
+    want = {"min": h.min(), "mean": h.mean(), "max": h.max(), **{f"{p}th percentile": np.percentile(h, p)
+                                                                for p in (10, 25, 50, 75, 90)}}
+    errors = {k: got[f"{pre} height ({k})"] - v for k, v in want.items()}
+    off = cKDTree(_even(band["base"], 0.01)).query(_even(lines[("anterior", "posterior")].base, 0.05))[0]
+    within = got[f"{pre} height uncertainty"]
+    print(f"\n{case}: uncertainty {within:.3f} mm; errors", {k: round(v, 3) for k, v in errors.items()},
+          f"base line off the band's top: median {np.median(off):.3f} mm")
+    assert all(abs(e) <= within for e in errors.values()), (within, errors)
+    assert np.median(off) <= within
+    # not a blanket bound: larger than on the clean fine meshes (at most 0.45 mm there)
+    assert within > 0.5
 
 
 @pytest.mark.parametrize("shape", ["partly_open", "open"])
@@ -954,6 +1042,7 @@ def test_a_central_coaptation_gap_is_not_bridged(tmp_path):
 
     facts = read_png(coaptation_figure(pyplot(), model, tmp_path))[0]
     assert f"base line {got[f'{pre} base line length']:.1f} mm" in facts["title"]
+    assert f"(heights to ±{got[f'{pre} height uncertainty']:.2f} mm)" in facts["title"]
     plan = facts["panels"][0]
     assert plan["title"] == "seen from the atrium" and plan["xlabel"] == "valve frame x (mm)"
     assert plan["legend"].count("coaptation base line") == 1 and "notch (tenting height)" in plan["legend"]
@@ -1070,6 +1159,14 @@ def test_label_map_route_tenting_and_billow_heights(shape):
     print(f"  base line against the band's top: {dz.min():+.2f} to {dz.max():+.2f} mm, "
           f"more than 0.5 mm off along {100 * off:.0f}% of it")
     assert np.abs(dz).max() < 1.5 and off < 0.4
+    # the stated uncertainty is the model's against its input (here the label surfaces, the
+    # model 0.04 mm from them: 0.71 / 0.62 mm), not the voxels' against the valve: it holds
+    # the mean height and the base line's median distance from the band's top (0.22 / 0.21
+    # mm), while single statistics go past it (the flat saddle's max height -0.92 mm)
+    within = got[f"{pre} height uncertainty"]
+    off = cKDTree(_even(band["base"], 0.01)).query(_even(lines[("anterior", "posterior")].base, 0.05))[0]
+    print(f"  height uncertainty {within:.2f} mm; base line off the band's top: median {np.median(off):.2f} mm")
+    assert abs(got[f"{pre} height (mean)"] - band["heights"].mean()) <= within and np.median(off) <= within
 
 
 @pytest.mark.parametrize("shape", ["flat_saddle", "default"])
