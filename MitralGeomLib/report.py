@@ -431,6 +431,27 @@ def figures(model, directory) -> list[Path]:
     return out
 
 
+def coaptation_notes(meas: dict) -> list[str]:
+    """The report's sentences on each leaflet pair's coaptation rows (``meas``, the table):
+    leaflets that do not touch, and heights whose stated uncertainty is as large as their
+    mean (the base line may lie that far off: the heights are not resolved)."""
+    notes = []
+    for key, value in meas.items():
+        pre = key.removesuffix(" leaflet distance (min)")
+        if pre != key and f"{pre} area (3D)" not in meas:
+            notes.append(f"{pre[len('Coaptation '):]}: the leaflets do not touch. They come {value:.2f} mm close at "
+                         f"the closest, more than the contact tolerance ({meas['Coaptation contact tolerance']:.2f} "
+                         "mm), so no coaptation is reported: an open or partly open valve, or a segmentation that "
+                         "leaves a gap between touching leaflets (then close it).")
+        pre = key.removesuffix(" height uncertainty")
+        if pre != key and value >= meas[f"{pre} height (mean)"]:
+            notes.append(f"{pre[len('Coaptation '):]}: the coaptation heights are not resolved. Their base line may "
+                         f"lie {value:.2f} mm off for the model's own error (the leaflets part at a grazing angle, so "
+                         f"hundredths of a millimetre in the sides move it by tenths), as much as the mean height "
+                         f"({meas[f'{pre} height (mean)']:.2f} mm) itself. A finer, less noisy surface narrows it.")
+    return notes
+
+
 def write_report(model, directory) -> list[Path]:
     """report.json, the figures and report.html in ``directory`` (made if missing)."""
     directory = Path(directory)
@@ -473,13 +494,7 @@ def write_report(model, directory) -> list[Path]:
                  "leaflet shows no indentations")
         notes.append(f"Carpentier scallops A1-A3 / P1-P3 are split {where}; each point takes the scallop of where "
                      "its column leaves the annulus.")
-    for key, gap in meas.items():
-        pre = key.removesuffix(" leaflet distance (min)")
-        if pre != key and f"{pre} area (3D)" not in meas:
-            notes.append(f"{pre[len('Coaptation '):]}: the leaflets do not touch. They come {gap:.2f} mm close at "
-                         f"the closest, more than the contact tolerance ({meas['Coaptation contact tolerance']:.2f} "
-                         "mm), so no coaptation is reported: an open or partly open valve, or a segmentation that "
-                         "leaves a gap between touching leaflets (then close it).")
+    notes += coaptation_notes(meas)
     notes = "".join(f"<p>{html.escape(n)}</p>" for n in notes)
     warnings = "".join(f"<li>{html.escape(w)}</li>" for w in model.warnings)
     if warnings:

@@ -897,6 +897,9 @@ def test_closed_family_analysed_coaptation_and_tenting(shape):
     within = got[f"{pre} height uncertainty"]
     assert within < 0.5 and all(abs(got[k] - v) <= within for k, (v, _) in want.items()
                                  if " height (" in k and "(min)" not in k and "(10th" not in k)
+    from MitralGeomLib.report import coaptation_notes
+
+    assert not any("not resolved" in n for n in coaptation_notes(got))
     carried = got[f"{pre} base line extrapolated length"]
     print(f"  base line extrapolated: {carried:.2f} mm")
     assert 2.5 < carried < 6.0
@@ -1295,6 +1298,14 @@ def test_mvtool_sample_every_quantity_physiological(tee_sample):
     assert got[f"{pre} leaflet distance (min)"] <= got[f"{pre} leaflet distance (median)"] < \
         got["Coaptation contact tolerance"]
     assert got[f"{pre} height (min)"] <= got[f"{pre} height (mean)"] <= got[f"{pre} height (max)"]
+    # The model's sides lie 0.14-0.17 mm from the label surfaces and the contact is taken
+    # within a thickness (the slit the segmentation leaves): the base line may lie 1.6 mm
+    # off, more than the mean height (0.55 mm). The report says the heights are not
+    # resolved (on the closed phantoms' fine meshes, where they are, it does not)
+    from MitralGeomLib.report import coaptation_notes
+
+    assert got[f"{pre} height uncertainty"] > got[f"{pre} height (mean)"]
+    assert any(n.startswith("anterior - posterior: the coaptation heights are not resolved") for n in coaptation_notes(got))
 
 
 @pytest.mark.parametrize("sample", ["008_00_gt", "008_00_pred"])
