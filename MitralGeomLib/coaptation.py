@@ -850,9 +850,9 @@ def height_uncertainty(first_error_mm: float, second_error_mm: float, parting_ra
     leaflets' crests alike moves both sides away from each other there: the errors add).
     That holds for errors up to about a fifth of the contact tolerance (which is at least
     twice the sides' 95th percentile error); beyond, the fit loses the rows near the base
-    and the base moves further. Where no column's parting was fitted the base is where the gap comes within the
-    tolerance: two sheets parting over a crest of radius R (about half a thickness) are
-    that far apart sqrt(2 R tolerance) above where they part."""
+    and the base moves further. Where no column's parting was fitted the base is where
+    the gap comes within the tolerance: two sheets parting over a crest of radius R
+    (about half a thickness) are that far apart sqrt(2 R tolerance) above where they part."""
     if not np.isfinite(parting_rate) or parting_rate <= 0:
         return float(np.sqrt(thickness_mm * tolerance_mm))
     return float(np.sqrt(first_error_mm + second_error_mm) / parting_rate)
