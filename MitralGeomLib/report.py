@@ -437,6 +437,8 @@ def coaptation_notes(meas: dict) -> list[str]:
     mean (the base line may lie that far off: the heights are not resolved)."""
     notes = []
     for key, value in meas.items():
+        if not key.startswith("Coaptation "):
+            continue
         pre = key.removesuffix(" leaflet distance (min)")
         if pre != key and f"{pre} area (3D)" not in meas:
             notes.append(f"{pre[len('Coaptation '):]}: the leaflets do not touch. They come {value:.2f} mm close at "

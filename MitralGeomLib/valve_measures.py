@@ -160,6 +160,10 @@ def valve_measurements(model) -> dict:
             tenting.pop("Tenting height", None)
         out.update(tenting)
         out.update(coapt)
+        # the tenting height is the notch's depth, a point of the base line: as uncertain
+        within = [v for k, v in coapt.items() if k.endswith(" height uncertainty")]
+        if "Tenting height" in out and within:
+            out["Tenting height uncertainty"] = max(within)
 
     # --- scallops (a mitral valve: one whole valve, or anterior and posterior leaflets)
     split = scallop_split(model, surf)

@@ -937,7 +937,7 @@ def test_coaptation_heights_within_their_stated_uncertainty(case):
     ph = make_closed_phantom(FAMILY[shape], noise_mm=noise, transform="random", seed=seed,
                              **resolution_for(triangles))
     model = mg.analyze(ph.leaflets, CHART)
-    got, lines = valve_coaptation(model)
+    got, (_, lines) = model.measurements(), valve_coaptation(model)
     pre = "Coaptation anterior - posterior"
     band = _band_truth(ph.truth.leaflets["anterior"])
     h = band["heights"]
@@ -950,6 +950,11 @@ def test_coaptation_heights_within_their_stated_uncertainty(case):
           f"base line off the band's top: median {np.median(off):.3f} mm")
     assert all(abs(e) <= within for e in errors.values()), (within, errors)
     assert np.median(off) <= within
+    # the tenting height is the notch's depth, a base point: as uncertain (measured through
+    # the thirty: errors -0.45 to +0.49 mm, at most 0.81 of it)
+    tenting = got["Tenting height"] - _truth_tenting(ph)["Tenting height"]
+    print(f"  tenting height error {tenting:+.3f} mm")
+    assert got["Tenting height uncertainty"] == within and abs(tenting) <= within
     # not a blanket bound: larger than on the clean fine meshes (at most 0.45 mm there)
     assert within > 0.5
 
