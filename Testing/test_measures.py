@@ -897,6 +897,7 @@ def test_closed_family_analysed_coaptation_and_tenting(shape):
     within = got[f"{pre} height uncertainty"]
     assert within < 0.5 and all(abs(got[k] - v) <= within for k, (v, _) in want.items()
                                  if " height (" in k and "(min)" not in k and "(10th" not in k)
+    assert abs(got["Tenting height"] - want["Tenting height"][0]) <= got["Tenting height uncertainty"] == within
     from MitralGeomLib.report import coaptation_notes
 
     assert not any("not resolved" in n for n in coaptation_notes(got))
