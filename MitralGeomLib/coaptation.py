@@ -734,9 +734,9 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
     "notch" (the base points where the columns part over the crest, not side by side:
     `_across`; `_despiked`), "heights" (mm, at points 0.1 mm apart along the base line)
     and "gap" (mm, the median over the touching columns of the gap the sides keep where
-    they touch), "parting_rate" (1/sqrt(mm), the median over the columns of the base line
-    of the rate the gap grows at above the base, `_parting`; NaN where none was fitted)
-    and "thickness" (mm, the first leaflet's median).
+    they touch), "parting_rates" (1/sqrt(mm), per column of the base line the rate the
+    gap grows at above the base, `_parting`; NaN where not fitted) and "floors" (mm, per
+    column of the base line the gap its sides keep where they touch).
     """
     from .closest import SurfaceLocator
 
@@ -790,15 +790,9 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
             "notch": _despiked(np.array([f[1] for f in over_crest if not f[5]]).reshape(-1, 3)),
             "base_runs": base_runs, "margin_runs": margin_runs, "carried": carried,
             "heights": heights,
-            "gap": float(np.median([f[3] for f in found])), "parting_rate": _median_rate(over_crest),
-            "thickness": thick}
-
-
-def _median_rate(columns: list) -> float:
-    """The median of the touching ``columns``' parting rates (`_parting`), NaN if none was fitted."""
-    rates = np.array([f[7] for f in columns], float)
-    rates = rates[np.isfinite(rates)]
-    return float(np.median(rates)) if len(rates) else float("nan")
+            "gap": float(np.median([f[3] for f in found])),
+            "parting_rates": np.array([f[7] for f in over_crest], float),
+            "floors": np.array([f[3] for f in over_crest], float)}
 
 
 def closest_distance(first: dict, second: dict, candidates: int = 256, near_mm: float = 5.0) -> float:
@@ -837,25 +831,35 @@ def _densify(curve: np.ndarray, step: float) -> np.ndarray:
     return at_fractions(curve, np.linspace(0.0, 1.0, max(2, int(np.ceil(length / step)) + 1)))
 
 
-def height_uncertainty(first_error_mm: float, second_error_mm: float, parting_rate: float,
-                       tolerance_mm: float, thickness_mm: float) -> float:
+def height_uncertainty(first_error_mm: float, second_error_mm: float, parting_rates: np.ndarray,
+                       floors_mm: np.ndarray, tolerance_mm: float) -> float:
     """How far (mm) the coaptation base line, and with it each height, may lie from the true
-    one, given how far each leaflet's modelled sides may lie from the true sides.
+    one, given how far each leaflet's modelled sides may lie from the true sides: the
+    median over the base line's columns.
 
     The leaflets part at a grazing angle: above the base the gap grows as (rate x
-    distance)^2 (`_parting`; on the phantoms the rate is about 0.4 per square-root
-    millimetre, the gap reaching half a millimetre some 2 mm up), so an error e of the
-    gap moves the base by sqrt(e) / rate: 0.03 mm of error in the sides, 0.4 mm along the
-    band. The gap's error is up to the two sides' errors together (a model rounding both
-    leaflets' crests alike moves both sides away from each other there: the errors add).
-    That holds for errors up to about a fifth of the contact tolerance (which is at least
-    twice the sides' 95th percentile error); beyond, the fit loses the rows near the base
-    and the base moves further. Where no column's parting was fitted the base is where
-    the gap comes within the tolerance: two sheets parting over a crest of radius R
-    (about half a thickness) are that far apart sqrt(2 R tolerance) above where they part."""
-    if not np.isfinite(parting_rate) or parting_rate <= 0:
-        return float(np.sqrt(thickness_mm * tolerance_mm))
-    return float(np.sqrt(first_error_mm + second_error_mm) / parting_rate)
+    distance)^2 (``parting_rates``, per column, `_parting`; on the phantoms about 0.4 per
+    square-root millimetre, the gap reaching half a millimetre some 2 mm up), so an error
+    e of the gap moves the base by sqrt(e) / rate: 0.03 mm of error in the sides, 0.4 mm
+    along the band. The gap's error is up to the two sides' errors together (a model
+    rounding both leaflets' crests alike moves both sides away from each other there: the
+    errors add). That holds for errors up to about a sixth of the contact tolerance (which
+    is at least twice the sides' 95th percentile error); beyond, the base moves further,
+    though the fitted rate then falls with it (on the phantoms' noisy and faceted meshes,
+    sides 0.03-0.10 mm off, the bound held). A column whose rate could not be fitted has
+    its base where the gap comes within the tolerance, above the floor it keeps over the
+    contact (``floors_mm``): by the median rate, up to sqrt(tolerance - floor + e) / rate
+    from where the sides part. NaN where no column's rate was fitted (nothing says how
+    fast the gap opens)."""
+    rates = np.asarray(parting_rates, float)
+    fitted = np.isfinite(rates) & (rates > 0)
+    if not fitted.any():
+        return float("nan")
+    error = first_error_mm + second_error_mm
+    closing = np.clip(tolerance_mm - np.asarray(floors_mm, float), 0.0, None)
+    per_column = np.where(fitted, np.sqrt(error) / np.where(fitted, rates, 1.0),
+                          np.sqrt(closing + error) / float(np.median(rates[fitted])))
+    return float(np.median(per_column))
 
 
 def coaptation_measurements(surfaces: dict, grids: dict, pairs, tolerance_mm: float, lines: dict | None = None,
@@ -897,8 +901,8 @@ def coaptation_measurements(surfaces: dict, grids: dict, pairs, tolerance_mm: fl
         out[f"{pre} leaflet distance (median)"] = got["gap"]
         if side_error_mm is not None:
             out[f"{pre} height uncertainty"] = height_uncertainty(side_error_mm[n1], side_error_mm[n2],
-                                                                  got["parting_rate"], tolerance_mm,
-                                                                  got["thickness"])
+                                                                  got["parting_rates"], got["floors"],
+                                                                  tolerance_mm)
         h = got["heights"]
         for stat in ("min", "mean", "max"):
             out[f"{pre} height ({stat})"] = float(getattr(np, stat)(h))

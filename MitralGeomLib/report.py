@@ -289,7 +289,7 @@ def coaptation_figure(plt, model, directory: Path) -> Path | None:
         title = (f"coaptation: base line {coapt[f'{pre} base line length']:.1f} mm "
                  f"({coapt[f'{pre} base line extrapolated length']:.1f} carried on to the commissures), "
                  f"mean height {coapt[f'{pre} height (mean)']:.2f} mm"
-                 f"{'' if within is None else f' (heights to ±{within:.2f} mm)'}, "
+                 f"{'' if within is None or not np.isfinite(within) else f' (heights to ±{within:.2f} mm)'}, "
                  f"area {coapt[f'{pre} area (3D)']:.1f} mm^2")
     else:
         sides = [np.vstack([surf[f"{n}/atrial"].points, surf[f"{n}/ventricular"].points]) for n in names]
@@ -434,7 +434,7 @@ def figures(model, directory) -> list[Path]:
 def coaptation_notes(meas: dict) -> list[str]:
     """The report's sentences on each leaflet pair's coaptation rows (``meas``, the table):
     leaflets that do not touch, and heights whose stated uncertainty is as large as their
-    mean (the base line may lie that far off: the heights are not resolved)."""
+    mean (the base line may lie that far off: the heights are not resolved) or not known."""
     notes = []
     for key, value in meas.items():
         if not key.startswith("Coaptation "):
@@ -446,7 +446,11 @@ def coaptation_notes(meas: dict) -> list[str]:
                          "mm), so no coaptation is reported: an open or partly open valve, or a segmentation that "
                          "leaves a gap between touching leaflets (then close it).")
         pre = key.removesuffix(" height uncertainty")
-        if pre != key and value >= meas[f"{pre} height (mean)"]:
+        if pre != key and not np.isfinite(value):
+            notes.append(f"{pre[len('Coaptation '):]}: how far the coaptation heights may be off is not known: no "
+                         "column's parting from the neighbour could be followed (nothing says how fast the gap opens "
+                         "above the base line). Read them with care.")
+        elif pre != key and value >= meas[f"{pre} height (mean)"]:
             notes.append(f"{pre[len('Coaptation '):]}: the coaptation heights are not resolved. Their base line may "
                          f"lie {value:.2f} mm off for the model's own error (the leaflets part at a grazing angle, so "
                          f"hundredths of a millimetre in the sides move it by tenths), as much as the mean height "

@@ -160,9 +160,10 @@ def valve_measurements(model) -> dict:
             tenting.pop("Tenting height", None)
         out.update(tenting)
         out.update(coapt)
-        # the tenting height is the notch's depth, a point of the base line: as uncertain
+        # the tenting height is at least the notch's depth, a point of the base line: as
+        # uncertain (where the blanket lies deeper, its own point is a modelled side's, surer)
         within = [v for k, v in coapt.items() if k.endswith(" height uncertainty")]
-        if "Tenting height" in out and within:
+        if "Tenting height" in out and within and notch is not None and len(notch):
             out["Tenting height uncertainty"] = max(within)
 
     # --- scallops (a mitral valve: one whole valve, or anterior and posterior leaflets)

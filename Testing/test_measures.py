@@ -267,6 +267,11 @@ def _even(curve, step):
     return np.stack([np.interp(u, d, curve[:, k]) for k in range(3)], 1)
 
 
+def _base_line_off(band, base):
+    """Each point of a found base line (0.05 mm apart) to the band's true top (mm)."""
+    return cKDTree(_even(band["base"], 0.01)).query(_even(base, 0.05))[0]
+
+
 def _band_truth(leaf, n=2000, t=None):
     """The coaptation band on the truth atrial side: base line (band top), margin line
     (free edge), SlicerHeart heights (from points evenly spaced along the base line to the
@@ -540,8 +545,8 @@ def test_parting_rate_and_the_base_lines_uncertainty():
     above where the sheets part: `_parting` puts the base there and measures the rate. An
     error e of the gap above the contact (the crest modelled e too far out, or in) moves
     the base by up to sqrt(e) / rate, the bound `height_uncertainty` states (measured 0.16
-    to 0.60 of it); the two sides' errors add; without a fitted rate the bound is the
-    threshold's."""
+    to 0.60 of it). A column whose rate cannot be fitted has its base at the contact's first
+    row: as far from the parting as the gap takes to close to the tolerance."""
     from MitralGeomLib.coaptation import _parting, height_uncertainty
 
     ell = np.arange(0.0, 12.0001, 0.125)  # mm along the column, annulus to free edge
@@ -557,18 +562,30 @@ def test_parting_rate_and_the_base_lines_uncertainty():
     # errors up to a sixth of the tolerance (the tolerance is at least twice the sides' 95th
     # percentile error); at a third of it (0.1 mm here) the base moved 1.2 times the bound
     for e in (0.01, 0.03, 0.05):
-        bound = height_uncertainty(e, 0.0, rate, tol, 1.0)
-        assert bound == pytest.approx(np.sqrt(e) / rate)
+        # one side off by e, or the two by e / 2 each: the gap's error is their sum
+        for sides in ((e, 0.0), (0.5 * e, 0.5 * e)):
+            assert height_uncertainty(*sides, np.full(5, rate), np.full(5, floor), tol) == \
+                pytest.approx(np.sqrt(e) / rate)
+        bound = np.sqrt(e) / rate
         for sign in (1.0, -1.0):
             gap = floor + np.where(d > 0, np.clip((rate * d) ** 2 + sign * e, 0.0, None), 0.0)
             moved = parting(gap)[0] - base
             # within the bound, and not far inside it (the bound is the scale of the shift)
             assert 0.15 * bound < abs(moved) <= bound, (e, sign, moved, bound)
-    assert height_uncertainty(0.03, 0.04, rate, tol, 1.0) == pytest.approx(np.sqrt(0.07) / rate)
-    # too few rows above the contact to fit: the base is the contact's first row, known to
-    # the distance two sheets parting over a half-thickness crest reach the tolerance at
+    # a gap that jumps past the fitted range (no rows to fit): the base is the contact's
+    # first row, the rate unknown; and one that does not close towards the contact
     assert np.isnan(parting(np.where(d > 0.2, 1.0, floor))[1])
-    assert height_uncertainty(0.03, 0.03, float("nan"), tol, 1.2) == pytest.approx(np.sqrt(1.2 * tol))
+    assert np.isnan(parting(np.where(d > 0, floor + 0.45 - 0.01 * d, floor))[1])
+    # by the median fitted rate, such a column's base may lie as far off as the gap takes to
+    # close from the tolerance to its floor: the median over the columns says so where most
+    # are such
+    floors = np.full(5, floor)
+    got = height_uncertainty(0.02, 0.02, np.array([0.4, 0.5, np.nan, np.nan, np.nan]), floors, tol)
+    assert got == pytest.approx(np.sqrt(tol - floor + 0.04) / 0.45)
+    assert height_uncertainty(0.02, 0.02, np.array([0.4, 0.4, 0.4, np.nan, np.nan]), floors, tol) == \
+        pytest.approx(np.sqrt(0.04) / 0.4)
+    # no column fitted: not known
+    assert np.isnan(height_uncertainty(0.02, 0.02, np.full(5, np.nan), floors, tol))
 
 
 def test_rim_margins_square_to_the_column_and_the_rim():
@@ -929,7 +946,7 @@ def test_coaptation_heights_within_their_stated_uncertainty(case):
     statistics up to 1.06 mm off). "... height uncertainty" (`coaptation.height_uncertainty`:
     the sides' error carried through the square law the gap opens by) says how far: every
     height statistic (at most 0.88 of it) and the base line's median distance from the
-    band's true top within it. It grows with the model's error: measured 0.54-1.92 mm on
+    band's true top within it. It grows with the model's error: measured 0.5-1.9 mm on
     these thirty, 0.24-0.45 on the clean fine meshes."""
     from MitralGeomLib.phantom_closed import resolution_for
     from MitralGeomLib.valve_measures import valve_coaptation
@@ -945,7 +962,7 @@ def test_coaptation_heights_within_their_stated_uncertainty(case):
     want = {"min": h.min(), "mean": h.mean(), "max": h.max(), **{f"{p}th percentile": np.percentile(h, p)
                                                                 for p in (10, 25, 50, 75, 90)}}
     errors = {k: got[f"{pre} height ({k})"] - v for k, v in want.items()}
-    off = cKDTree(_even(band["base"], 0.01)).query(_even(lines[("anterior", "posterior")].base, 0.05))[0]
+    off = _base_line_off(band, lines[("anterior", "posterior")].base)
     within = got[f"{pre} height uncertainty"]
     print(f"\n{case}: uncertainty {within:.3f} mm; errors", {k: round(v, 3) for k, v in errors.items()},
           f"base line off the band's top: median {np.median(off):.3f} mm")
@@ -1173,9 +1190,9 @@ def test_label_map_route_tenting_and_billow_heights(shape):
     # the mean height and the base line's median distance from the band's top (0.22 / 0.21
     # mm), while single statistics go past it (the flat saddle's max height -0.92 mm)
     within = got[f"{pre} height uncertainty"]
-    off = cKDTree(_even(band["base"], 0.01)).query(_even(lines[("anterior", "posterior")].base, 0.05))[0]
-    print(f"  height uncertainty {within:.2f} mm; base line off the band's top: median {np.median(off):.2f} mm")
-    assert abs(got[f"{pre} height (mean)"] - band["heights"].mean()) <= within and np.median(off) <= within
+    base_off = np.median(_base_line_off(band, lines[("anterior", "posterior")].base))
+    print(f"  height uncertainty {within:.2f} mm; base line off the band's top: median {base_off:.2f} mm")
+    assert abs(got[f"{pre} height (mean)"] - band["heights"].mean()) <= within and base_off <= within
 
 
 @pytest.mark.parametrize("shape", ["flat_saddle", "default"])
@@ -1305,7 +1322,7 @@ def test_mvtool_sample_every_quantity_physiological(tee_sample):
         got["Coaptation contact tolerance"]
     assert got[f"{pre} height (min)"] <= got[f"{pre} height (mean)"] <= got[f"{pre} height (max)"]
     # The model's sides lie 0.14-0.17 mm from the label surfaces and the contact is taken
-    # within a thickness (the slit the segmentation leaves): the base line may lie 1.6 mm
+    # within a thickness (the slit the segmentation leaves): the base line may lie 2.6 mm
     # off, more than the mean height (0.55 mm). The report says the heights are not
     # resolved (on the closed phantoms' fine meshes, where they are, it does not)
     from MitralGeomLib.report import coaptation_notes
