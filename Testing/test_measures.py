@@ -928,6 +928,26 @@ def test_closed_family_analysed_coaptation_and_tenting(shape):
     assert got[f"{pre} leaflet distance (min)"] <= got[f"{pre} leaflet distance (median)"]
 
 
+def test_report_notes_on_the_coaptation_rows():
+    """The report's sentences from the table's coaptation rows: leaflets that do not touch;
+    heights whose uncertainty is as large as their mean (not resolved) or not known; none
+    where the heights are resolved, and none from rows of other quantities."""
+    from MitralGeomLib.report import coaptation_notes
+
+    pre = "Coaptation anterior - posterior"
+    touching = {"Coaptation contact tolerance": 0.33, f"{pre} leaflet distance (min)": 0.0, f"{pre} area (3D)": 70.0,
+                f"{pre} height (mean)": 2.5, "Tenting height": 6.0, "Tenting height uncertainty": 9.0}
+    assert coaptation_notes({**touching, f"{pre} height uncertainty": 0.6}) == []
+    notes = coaptation_notes({**touching, f"{pre} height uncertainty": 2.5})
+    assert len(notes) == 1 and notes[0].startswith("anterior - posterior: the coaptation heights are not resolved")
+    assert "2.50 mm off" in notes[0]
+    notes = coaptation_notes({**touching, f"{pre} height uncertainty": float("nan")})
+    assert len(notes) == 1 and "is not known" in notes[0]
+    apart = {"Coaptation contact tolerance": 0.33, f"{pre} leaflet distance (min)": 1.2}
+    notes = coaptation_notes(apart)
+    assert len(notes) == 1 and notes[0].startswith("anterior - posterior: the leaflets do not touch. They come 1.20 mm")
+
+
 #: Closed shapes at default settings from meshes as they come: (shape, triangles a leaflet,
 #: vertex noise mm, seed of the noise and the random rigid motion).
 AS_THEY_COME = {"FE resolution, 0.05 mm noise": ("default", 5000, 0.05, 7),
