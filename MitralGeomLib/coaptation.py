@@ -855,11 +855,10 @@ def height_uncertainty(first_error_mm: float, second_error_mm: float, parting_ra
     fitted = np.isfinite(rates) & (rates > 0)
     if not fitted.any():
         return float("nan")
-    error = first_error_mm + second_error_mm
-    closing = np.clip(tolerance_mm - np.asarray(floors_mm, float), 0.0, None)
-    per_column = np.where(fitted, np.sqrt(error) / np.where(fitted, rates, 1.0),
-                          np.sqrt(closing + error) / float(np.median(rates[fitted])))
-    return float(np.median(per_column))
+    # an unfitted column: at the median rate, from the tolerance down to its floor as well
+    closing = np.where(fitted, 0.0, np.clip(tolerance_mm - np.asarray(floors_mm, float), 0.0, None))
+    rates = np.where(fitted, rates, np.median(rates[fitted]))
+    return float(np.median(np.sqrt(closing + first_error_mm + second_error_mm) / rates))
 
 
 def coaptation_measurements(surfaces: dict, grids: dict, pairs, tolerance_mm: float, lines: dict | None = None,

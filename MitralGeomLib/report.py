@@ -439,22 +439,26 @@ def coaptation_notes(meas: dict) -> list[str]:
     for key, value in meas.items():
         if not key.startswith("Coaptation "):
             continue
-        pre = key.removesuffix(" leaflet distance (min)")
-        if pre != key and f"{pre} area (3D)" not in meas:
-            notes.append(f"{pre[len('Coaptation '):]}: the leaflets do not touch. They come {value:.2f} mm close at "
-                         f"the closest, more than the contact tolerance ({meas['Coaptation contact tolerance']:.2f} "
-                         "mm), so no coaptation is reported: an open or partly open valve, or a segmentation that "
-                         "leaves a gap between touching leaflets (then close it).")
-        pre = key.removesuffix(" height uncertainty")
-        if pre != key and not np.isfinite(value):
-            notes.append(f"{pre[len('Coaptation '):]}: how far the coaptation heights may be off is not known: no "
-                         "column's parting from the neighbour could be followed (nothing says how fast the gap opens "
-                         "above the base line). Read them with care.")
-        elif pre != key and value >= meas[f"{pre} height (mean)"]:
-            notes.append(f"{pre[len('Coaptation '):]}: the coaptation heights are not resolved. Their base line may "
-                         f"lie {value:.2f} mm off for the model's own error (the leaflets part at a grazing angle, so "
-                         f"hundredths of a millimetre in the sides move it by tenths), as much as the mean height "
-                         f"({meas[f'{pre} height (mean)']:.2f} mm) itself. A finer, less noisy surface narrows it.")
+        if key.endswith(" leaflet distance (min)"):
+            pre = key.removesuffix(" leaflet distance (min)")
+            if f"{pre} area (3D)" not in meas:
+                notes.append(f"{pre[len('Coaptation '):]}: the leaflets do not touch. They come {value:.2f} mm close "
+                             f"at the closest, more than the contact tolerance "
+                             f"({meas['Coaptation contact tolerance']:.2f} mm), so no coaptation is reported: an "
+                             "open or partly open valve, or a segmentation that leaves a gap between touching "
+                             "leaflets (then close it).")
+        elif key.endswith(" height uncertainty"):
+            pre = key.removesuffix(" height uncertainty")
+            mean = meas[f"{pre} height (mean)"]
+            if not np.isfinite(value):
+                notes.append(f"{pre[len('Coaptation '):]}: how far the coaptation heights may be off is not known: "
+                             "no column's parting from the neighbour could be followed (nothing says how fast the "
+                             "gap opens above the base line). Read them with care.")
+            elif value >= mean:
+                notes.append(f"{pre[len('Coaptation '):]}: the coaptation heights are not resolved. Their base line "
+                             f"may lie {value:.2f} mm off for the model's own error (the leaflets part at a grazing "
+                             "angle, so hundredths of a millimetre in the sides move it by tenths), as much as the "
+                             f"mean height ({mean:.2f} mm) itself. A finer, less noisy surface narrows it.")
     return notes
 
 

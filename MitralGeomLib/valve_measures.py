@@ -303,7 +303,8 @@ def _leaflet_coaptation(model, thickness_mm: float) -> tuple[dict, dict]:
     from .coaptation import coaptation_measurements, contact_grid, contact_tolerance
 
     charts = model.leaflets
-    p95 = max((q.get("reconstruction_p95_mm", 0.0) for q in model.quality.values()), default=0.0)
+    quality = model.quality
+    p95 = max((q.get("reconstruction_p95_mm", 0.0) for q in quality.values()), default=0.0)
     # the surfaces on a grid fine along the columns, where the leaflets part
     dense = {n: contact_grid(l, thickness_mm, model.grid_shape(l)[1]) for n, l in charts.items()}
     sides = {n: d[0] for n, d in dense.items()}
@@ -313,7 +314,7 @@ def _leaflet_coaptation(model, thickness_mm: float) -> tuple[dict, dict]:
         tolerances.append(thickness_mm)
     # how far each leaflet's modelled sides may lie from the true ones: the base line's
     # uncertainty follows from it (`coaptation.height_uncertainty`)
-    errors = {n: model.quality.get(n, {}).get("reconstruction_mean_mm") for n in charts}
+    errors = {n: quality.get(n, {}).get("reconstruction_mean_mm") for n in charts}
     errors = errors if all(e is not None for e in errors.values()) else None
     found, cache = [], {}
     for tol in tolerances:

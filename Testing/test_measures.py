@@ -18,6 +18,7 @@ from MitralGeomLib.mesh import Mesh
 from MitralGeomLib.papillary import group_points, papillary_measurements
 from MitralGeomLib.phantom import random_rotation
 from MitralGeomLib.phantom_closed import closed_phantom_family, make_closed_phantom
+from MitralGeomLib.report import coaptation_notes
 from MitralGeomLib.superquadric import grid_faces
 
 FAMILY = dict(closed_phantom_family())
@@ -272,6 +273,12 @@ def _base_line_off(band, base):
     return cKDTree(_even(band["base"], 0.01)).query(_even(base, 0.05))[0]
 
 
+def _height_stats(h):
+    """SlicerHeart's coaptation height statistics of heights ``h`` (mm), by the table's names."""
+    return {"mean": h.mean(), "max": h.max(), "min": h.min(), **{f"{p}th percentile": np.percentile(h, p)
+                                                                for p in (10, 25, 50, 75, 90)}}
+
+
 def _band_truth(leaf, n=2000, t=None):
     """The coaptation band on the truth atrial side: base line (band top), margin line
     (free edge), SlicerHeart heights (from points evenly spaced along the base line to the
@@ -523,8 +530,7 @@ def test_coaptation_on_exact_sides_in_a_chart_models_layout(shape):
     pre = "Coaptation anterior - posterior"
     band = _band_truth(tr.leaflets["anterior"], t=tr.contact_columns("anterior", "posterior", tol))
     h = band["heights"]
-    stats = {"mean": h.mean(), "max": h.max(), "min": h.min(), **{f"{p}th percentile": np.percentile(h, p)
-                                                                 for p in (10, 25, 50, 75, 90)}}
+    stats = _height_stats(h)
     print(f"\n{shape}, exact sides (model / truth):", {k: (round(got[f"{pre} height ({k})"], 3), round(v, 3))
                                                     for k, v in stats.items()},
           {k: (round(got[f"{pre} {k}"], 2), round(band[k], 2)) for k in ("base line length", "margin line length",
@@ -902,10 +908,6 @@ def test_closed_family_analysed_coaptation_and_tenting(shape):
     for key, bound in (("base line length", 0.01), ("margin line length", 0.01), ("area (3D)", 0.05)):
         bound = tails.get(key, bound)
         assert abs(got[f"{pre} {key}"] / band[key] - 1) < bound, (key, got[f"{pre} {key}"], band[key])
-    # carried on at both commissures, each from two thicknesses in (the leaflets are about
-    # 1 mm thick) past the contact's last 0.25-0.75 mm short of the chart's edge: measured
-    # 3.0-5.1 mm (4.8-5.4 before the thickness was bounded by the side-to-side distance;
-    # the contact now reaches nearer the chart's edge)
     # the heights from the 25th percentile up within the stated uncertainty, which stays
     # small on these clean meshes (the sides 0.007 mm from the input: measured 0.24-0.45
     # mm through the ten shapes). Not the lowest: they lie on the stretches carried on to
@@ -915,9 +917,11 @@ def test_closed_family_analysed_coaptation_and_tenting(shape):
     assert within < 0.5 and all(abs(got[k] - v) <= within for k, (v, _) in want.items()
                                  if " height (" in k and "(min)" not in k and "(10th" not in k)
     assert abs(got["Tenting height"] - want["Tenting height"][0]) <= got["Tenting height uncertainty"] == within
-    from MitralGeomLib.report import coaptation_notes
-
     assert not any("not resolved" in n for n in coaptation_notes(got))
+    # carried on at both commissures, each from two thicknesses in (the leaflets are about
+    # 1 mm thick) past the contact's last 0.25-0.75 mm short of the chart's edge: measured
+    # 3.0-5.1 mm (4.8-5.4 before the thickness was bounded by the side-to-side distance;
+    # the contact now reaches nearer the chart's edge)
     carried = got[f"{pre} base line extrapolated length"]
     print(f"  base line extrapolated: {carried:.2f} mm")
     assert 2.5 < carried < 6.0
@@ -932,8 +936,6 @@ def test_report_notes_on_the_coaptation_rows():
     """The report's sentences from the table's coaptation rows: leaflets that do not touch;
     heights whose uncertainty is as large as their mean (not resolved) or not known; none
     where the heights are resolved, and none from rows of other quantities."""
-    from MitralGeomLib.report import coaptation_notes
-
     pre = "Coaptation anterior - posterior"
     touching = {"Coaptation contact tolerance": 0.33, f"{pre} leaflet distance (min)": 0.0, f"{pre} area (3D)": 70.0,
                 f"{pre} height (mean)": 2.5, "Tenting height": 6.0, "Tenting height uncertainty": 9.0}
@@ -978,10 +980,7 @@ def test_coaptation_heights_within_their_stated_uncertainty(case):
     got, (_, lines) = model.measurements(), valve_coaptation(model)
     pre = "Coaptation anterior - posterior"
     band = _band_truth(ph.truth.leaflets["anterior"])
-    h = band["heights"]
-    want = {"min": h.min(), "mean": h.mean(), "max": h.max(), **{f"{p}th percentile": np.percentile(h, p)
-                                                                for p in (10, 25, 50, 75, 90)}}
-    errors = {k: got[f"{pre} height ({k})"] - v for k, v in want.items()}
+    errors = {k: got[f"{pre} height ({k})"] - v for k, v in _height_stats(band["heights"]).items()}
     off = _base_line_off(band, lines[("anterior", "posterior")].base)
     within = got[f"{pre} height uncertainty"]
     print(f"\n{case}: uncertainty {within:.3f} mm; errors", {k: round(v, 3) for k, v in errors.items()},
@@ -1345,8 +1344,6 @@ def test_mvtool_sample_every_quantity_physiological(tee_sample):
     # within a thickness (the slit the segmentation leaves): the base line may lie 2.6 mm
     # off, more than the mean height (0.55 mm). The report says the heights are not
     # resolved (on the closed phantoms' fine meshes, where they are, it does not)
-    from MitralGeomLib.report import coaptation_notes
-
     assert got[f"{pre} height uncertainty"] > got[f"{pre} height (mean)"]
     assert any(n.startswith("anterior - posterior: the coaptation heights are not resolved") for n in coaptation_notes(got))
 
