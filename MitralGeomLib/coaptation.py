@@ -28,9 +28,11 @@ rim) the contact runs on to the free edge, whose modelled rim is the tip of the 
 edge, and the margin is where the rounding starts: half a thickness up the column from
 that tip and half a thickness across, square to the column and the rim (`_rim_margins`).
 A chart model stops a rim band short of the commissural edges and is least sure over the
-two thicknesses before that, so where the contact runs to the chart's first or last
-columns the two lines, less those unsure points, run on to the plane through the
-commissure (the corner where the free edge meets the commissural edge) across them: the
+two thicknesses before that (and, its sides resolving nothing finer than its feature
+size, over one feature more), so where the contact runs to within that of the chart's
+first or last columns (and no other contact lies nearer the commissure) the two lines,
+less the unsure points, run on to the plane through the commissure (the corner where the
+free edge meets the commissural edge) across them: the
 margin straight, the base line in its own direction but kept on the band, following the
 margin's curve (`_to_commissures`; "... base line extrapolated length" says how much of
 the base line that is); a break in the contact whose base points lie within a thickness
@@ -642,21 +644,34 @@ def _free_edge_rim(surfaces: dict, grid: tuple[int, int]) -> np.ndarray | None:
 
 
 def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, rim: np.ndarray,
-                    thickness_mm: float) -> tuple[np.ndarray, np.ndarray, float, tuple]:
+                    thickness_mm: float, feature_mm: float = 0.0,
+                    open_ends: tuple = (True, True)) -> tuple[np.ndarray, np.ndarray, float, tuple]:
     """A run's base and margin lines carried on to the commissures where the run ends
-    within two thicknesses (along the free edge's rim ``rim``, `_free_edge_rim`) of the
-    chart's first or last column, the stretch where the model is unsure of its sides
-    (below); the length of base line carried on (mm); and, at the lines' start and at
-    their end, whether the base line and whether the margin were carried on there.
+    within two thicknesses and one feature ``feature_mm`` (along the free edge's rim
+    ``rim``, `_free_edge_rim`) of the chart's first or last column, the stretch where the
+    model is unsure of its sides (below); the length of base line carried on (mm); and,
+    at the lines' start and at their end, whether the base line and whether the margin
+    were carried on there. Not towards an end whose ``open_ends`` entry (start, end) is
+    False: another run of touching columns lies between it and the chart's edge, the
+    leaflets touching again nearer the commissure (so the columns between part, or the
+    model is wrong there), and carried on, the lines would run over that run's.
 
     The chart stops a rim band (about a thickness) short of each commissural edge, and
     over the two thicknesses before that the modelled sides of both leaflets bend towards
     the commissure's rounded edge: the last columns' partings rise and their contacts may
-    stop short of the rim. So the base line's last two thicknesses are dropped, and the
-    margin's columns within two thicknesses of the end whose contact does not reach the
-    rim (unless none of the run's does); each line then runs on (the base line in its
-    direction over the four thicknesses before, the margin, which follows the rim, over
-    two) to the plane through the corner where the free edge meets the commissural edge
+    stop short of the rim; and the model's sides resolve nothing finer than its feature
+    size (the smallest half-wavelength of the chart's fields,
+    `Settings.chart_feature_mm`), so that rounding reaches about one feature further in.
+    At the default 1.5 mm feature, on meshes as they come (FE resolution with noise),
+    contacts ended up to 2.9 mm from the chart's edge, against 1.0 mm at 0.75 mm; not
+    carried on, the lines came out 3-8% short and the heights 0.1-0.3 mm high. A gap
+    the leaflets really leave at a commissure, if no longer than that, is not told from
+    the model's edge and is bridged.
+
+    So the base line's last two thicknesses are dropped, and the margin's columns within
+    two thicknesses of the end whose contact does not reach the rim (unless none of the
+    run's does); each line then runs on (the base line in its direction over the four
+    thicknesses before, the margin, which follows the rim, over two) to the plane through the corner where the free edge meets the commissural edge
     (the rim's end), across that direction: the margin straight, the base line kept on
     the band (`_along_the_band`; the band's up direction the sum of the margin-to-base
     chords of the columns two to three thicknesses from the run's end, about where the
@@ -672,7 +687,7 @@ def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, rim: np.nda
     for last in (True, False):
         cs = run if last else run[::-1]
         to_edge = along_rim[-1] - along_rim[cs[-1][0]] if last else along_rim[cs[-1][0]]
-        if to_edge > 2.0 * thickness_mm:
+        if to_edge > 2.0 * thickness_mm + feature_mm or not open_ends[int(last)]:
             continue
         corner = rim[-1] if last else rim[0]
         b, m = (base, margin) if last else (base[::-1], margin[::-1])
@@ -701,7 +716,7 @@ def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, rim: np.nda
 
 
 def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool = False,
-                    anchor_mm: float | None = None) -> dict | None:
+                    anchor_mm: float | None = None, feature_mm: float = 0.0) -> dict | None:
     """Coaptation of two neighbouring leaflets modelled over charts, or None without contact.
 
     Parameters
@@ -722,6 +737,10 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
         tolerance, when ``tolerance_mm`` is widened to a leaflet thickness for a
         segmentation's slit): the wider tolerance then extends contacts, but finds none
         where the leaflets nowhere come that close (a coaptation gap).
+    feature_mm : float
+        The model's feature size (`Settings.chart_feature_mm`): how much further than two
+        thicknesses in from a commissure a contact may end and still be carried on to it
+        (`_to_commissures`).
 
     Returns
     -------
@@ -760,7 +779,8 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
     half = 0.5 * thick
     rim = first["rim"]
     base_runs, margin_runs, over_crest, carried, end_area = [], [], [], 0.0, 0.0
-    for part in _column_runs(found, thick):
+    parts = _column_runs(found, thick)
+    for order, part in enumerate(parts):
         run = [found[i] for i in part]
         over = _off_the_side(run, first["grid"][1]) if centre else run
         over_crest.extend(over)
@@ -769,7 +789,10 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
             base = np.array([f[1] for f in over])
             base = smooth_arc(base, half) if len(base) >= 5 else base
             if rim is not None:
-                base, margin, added, ends = _to_commissures(run, base, margin, rim, thick)
+                # not across another run's columns, nearer the commissure: the leaflets touch
+                # again there, so the columns between part (or the model is wrong there)
+                base, margin, added, ends = _to_commissures(run, base, margin, rim, thick, feature_mm,
+                                                            (order == 0, order == len(parts) - 1))
                 carried += added
                 # the band the lines are carried on over, from the end columns to the lines' ends
                 for k, f, (base_on, margin_on) in ((0, run[0], ends[0]), (-1, run[-1], ends[1])):
@@ -863,7 +886,7 @@ def height_uncertainty(first_error_mm: float, second_error_mm: float, parting_ra
 
 def coaptation_measurements(surfaces: dict, grids: dict, pairs, tolerance_mm: float, lines: dict | None = None,
                             cache: dict | None = None, anchor_mm: float | None = None,
-                            side_error_mm: dict | None = None) -> dict:
+                            side_error_mm: dict | None = None, feature_mm: float = 0.0) -> dict:
     """SlicerHeart's coaptation metrics for each leaflet pair (mm, mm*mm), see the module
     docstring; ``surfaces`` / ``grids`` per leaflet name as `coaptation_pair` takes them.
     ``lines``, when given, receives {(L1, L2): `CoaptationLines`} ((K, 3)
@@ -873,7 +896,8 @@ def coaptation_measurements(surfaces: dict, grids: dict, pairs, tolerance_mm: fl
     ``anchor_mm``: see `coaptation_pair`.
     ``side_error_mm``: per leaflet name, how far (mm) its modelled sides may lie from the
     true ones (a model's mean distance from its input); given, each touching pair also
-    has "... height uncertainty" (`height_uncertainty`)."""
+    has "... height uncertainty" (`height_uncertainty`).
+    ``feature_mm``: see `coaptation_pair`."""
     out = {}
     leaves = cache if cache is not None else {}
     for n1, n2 in pairs:
@@ -883,7 +907,7 @@ def coaptation_measurements(surfaces: dict, grids: dict, pairs, tolerance_mm: fl
             leaves.setdefault(name, {"surfaces": surfaces[name], "grid": grids[name]})
         # a third leaflet meets the pair where the first leaflet has another neighbour
         centre = sum(n1 in p for p in pairs) > 1
-        got = coaptation_pair(leaves[n1], leaves[n2], tolerance_mm, centre, anchor_mm)
+        got = coaptation_pair(leaves[n1], leaves[n2], tolerance_mm, centre, anchor_mm, feature_mm)
         pre = f"Coaptation {n1} - {n2}"
         # how close the two come: with no contact the only row, saying how far apart
         out[f"{pre} leaflet distance (min)"] = closest_distance(leaves[n1], leaves[n2])

@@ -324,7 +324,7 @@ def _leaflet_coaptation(model, thickness_mm: float) -> tuple[dict, dict]:
         # open valve) the thickness would bridge a real gap
         got = coaptation_measurements(sides, grids, _neighbours(charts), tol, got_lines, cache,
                                       anchor_mm=tolerances[0] if tol > tolerances[0] else None,
-                                      side_error_mm=errors)
+                                      side_error_mm=errors, feature_mm=model.settings.chart_feature_mm)
         found.append((tol, got, got_lines))
     gaps = [v for k, v in found[-1][1].items() if k.endswith("leaflet distance (median)")]
     # A slit: within a thickness the sides keep a gap, and within the model's tolerance they

@@ -395,12 +395,23 @@ def test_coaptation_lines_carried_on_to_the_commissures():
     base, margin = np.array([f[1] for f in run]), np.array([f[2] for f in run])
     b, m, _, ends = _to_commissures(run, base, margin, rim, thick)
     assert b[0, 0] == pytest.approx(0.0) and m[0, 0] == pytest.approx(0.0) and ends[0] == (True, True)
-    # a run ending 3 mm (three thicknesses) from the chart's first column: left as found there
+    # ... but not where another run lies between it and that column (`coaptation_pair`)
+    b, m, _, ends = _to_commissures(run, base, margin, rim, thick, open_ends=(False, True))
+    assert np.allclose(b[0], base[0]) and np.allclose(m[0], margin[0]) and ends == ((False, False), (True, True))
+    # a run ending 3.5 mm (three and a half thicknesses) from the chart's first column: left as found there
     run = _columns(js[12:], np.zeros(len(js) - 12), np.full(len(js) - 12, -2.0), np.ones(len(js) - 12))
     base, margin = np.array([f[1] for f in run]), np.array([f[2] for f in run])
     b, m, _, ends = _to_commissures(run, base, margin, rim, thick)
     assert np.allclose(b[0], base[0]) and np.allclose(m[0], margin[0]) and b[-1, 0] == pytest.approx(30.0)
     assert ends[0] == (False, False) and ends[1] == (True, True)
+    # a model resolving 1.5 mm features is unsure of its sides one feature further in: a run
+    # ending 3 mm from that column carried on there, one ending 4.5 mm not
+    for first, carried_on in ((10, True), (16, False)):
+        run = _columns(js[first:], np.zeros(len(js) - first), np.full(len(js) - first, -2.0), np.ones(len(js) - first))
+        base, margin = np.array([f[1] for f in run]), np.array([f[2] for f in run])
+        b, m, _, ends = _to_commissures(run, base, margin, rim, thick, feature_mm=1.5)
+        assert ends[0] == (carried_on, carried_on) and ends[1] == (True, True)
+        assert (b[0, 0] == pytest.approx(0.0)) if carried_on else np.allclose(b[0], base[0])
     # a missing column (bases 0.5 mm apart) joins; five missing (1.5 mm) split
     found = [f for f in _columns(js, 0 * js, 0 * js - 2.0, np.ones(len(js))) if f[0] not in (40, 80, 81, 82, 83, 84)]
     runs = _column_runs(found, thick)
@@ -967,7 +978,7 @@ def test_coaptation_heights_within_their_stated_uncertainty(case):
     noise, finer with 0.1 mm and coarse, faceted: mean heights -0.10 to +0.40 mm, single
     statistics up to 1.06 mm off). "... height uncertainty" (`coaptation.height_uncertainty`:
     the sides' error carried through the square law the gap opens by) says how far: every
-    height statistic (at most 0.88 of it) and the base line's median distance from the
+    height statistic (at most 0.84 of it) and the base line's median distance from the
     band's true top within it. It grows with the model's error: measured 0.5-1.9 mm on
     these thirty, 0.24-0.45 on the clean fine meshes."""
     from MitralGeomLib.phantom_closed import resolution_for
@@ -994,6 +1005,14 @@ def test_coaptation_heights_within_their_stated_uncertainty(case):
     assert got["Tenting height uncertainty"] == within and abs(tenting) <= within
     # not a blanket bound: larger than on the clean fine meshes (at most 0.45 mm there)
     assert within > 0.5
+    # the lines reach the commissures: carried on from within two thicknesses and one of
+    # the model's features (1.5 mm) of the chart's edges (the FE mesh's contact ends 2.0 mm
+    # from one; carried on only from within two thicknesses, its lines were 6.5-6.9% short).
+    # The margin follows the rim (measured -0.6 to +0.5% here); the base line wanders with
+    # the model's error and comes out long on coarse facets (+1.4 to +8.4% here)
+    ratio = {k: got[f"{pre} {k}"] / band[k] - 1 for k in ("base line length", "margin line length")}
+    print("  lines against the band's:", {k: round(v, 3) for k, v in ratio.items()})
+    assert abs(ratio["margin line length"]) < 0.02 and -0.02 < ratio["base line length"] < 0.1
 
 
 @pytest.mark.parametrize("shape", ["partly_open", "open"])
@@ -1045,9 +1064,9 @@ def test_a_central_coaptation_gap_is_not_bridged(tmp_path):
     mm where the construction's bands come within the model's tolerance (too short to be
     carried on to the commissures, `coaptation._to_commissures`), the area 9.3 mm^2
     against 8.1, the lowest height 0.35 mm against 0.50. Each run's commissural end lies
-    in the two thicknesses by the chart's edge that the model is unsure of, and, the run
-    being too short to carry on, is used as found: there one run's heights dip to 0.35
-    mm and rise again to 1.05, where the other's fall to 0.50 (before the thickness was
+    in the two thicknesses and one feature by the chart's edge that the model is unsure
+    of, and, the run being too short to carry on, is used as found: there one run's
+    heights dip to 0.35 mm and rise again to 1.05, where the other's fall to 0.50 (before the thickness was
     bounded by the side-to-side distance, `leaflets._fit_leaflet`, they were 0.78 and
     0.57 mm)."""
     from dataclasses import replace
