@@ -654,7 +654,9 @@ def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, rim: np.nda
     were carried on there. Not towards an end whose ``open_ends`` entry (start, end) is
     False: another run of touching columns lies between it and the chart's edge, the
     leaflets touching again nearer the commissure (so the columns between part, or the
-    model is wrong there), and carried on, the lines would run over that run's.
+    model is wrong there), and carried on, the lines would run over that run's. Such a run
+    may be only a few columns of the unsure stretch; the lines then stop at the break (on
+    one of thirty phantoms as meshes come, the margin 3.5% short).
 
     The chart stops a rim band (about a thickness) short of each commissural edge, and
     over the two thicknesses before that the modelled sides of both leaflets bend towards
@@ -664,7 +666,7 @@ def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, rim: np.nda
     `Settings.chart_feature_mm`), so that rounding reaches about one feature further in.
     At the default 1.5 mm feature, on meshes as they come (FE resolution with noise),
     contacts ended up to 2.9 mm from the chart's edge, against 1.0 mm at 0.75 mm; not
-    carried on, the lines came out 3-8% short and the heights 0.1-0.3 mm high. A gap
+    carried on, the lines came out 3-8% short and the mean heights 0.26-0.32 mm high. A gap
     the leaflets really leave at a commissure, if no longer than that, is not told from
     the model's edge and is bridged.
 
@@ -740,7 +742,7 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
     feature_mm : float
         The model's feature size (`Settings.chart_feature_mm`): how much further than two
         thicknesses in from a commissure a contact may end and still be carried on to it
-        (`_to_commissures`).
+        (`_to_commissures`). The default 0 is for exact sides; pass a model's.
 
     Returns
     -------

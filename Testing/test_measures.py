@@ -477,12 +477,13 @@ def test_base_line_carried_on_along_a_curving_band():
     assert _along_the_band(line, curl, np.array([0.0, 0.0, 1.0]), 0.1, 1.5) is line
 
 
-def _chart_layout_sides(leaf, n_s=150, n_t=120, band_mm=1.0):
+def _chart_layout_sides(leaf, n_s=150, n_t=120, band_mm=1.0, thinned=()):
     """The truth leaflet's sides laid out as a chart model's (`ChartLeaflet.surfaces`):
     columns a band in from the commissural edges, rows from the annulus to 0.3 band above
     the free edge, then a rim row on the tip of the rounded free edge, resampled along it
     by arclength at the columns' fractions from corner to corner (as the model resamples
-    its traced rim, so by the commissures a column meets the rim off to one side)."""
+    its traced rim, so by the commissures a column meets the rim off to one side). The
+    columns ``thinned`` (indices) a tenth as thick: their sides stand off a neighbour."""
     from MitralGeomLib.leaflet_rims import arclength, at_fractions
     from MitralGeomLib.leaflets import grid_sides
 
@@ -501,6 +502,7 @@ def _chart_layout_sides(leaf, n_s=150, n_t=120, band_mm=1.0):
     normal = np.concatenate([normal, normal[-1:]])
     thick = leaf.thickness(S, T)
     thick = np.concatenate([thick, thick[-1:]])
+    thick[:, list(thinned)] *= 0.1
     rim = np.zeros(thick.shape, np.int8)
     rim[-1] = 1
     return grid_sides(mid, normal, thick, {"rim": rim}), (n_s + 1, n_t)
@@ -555,6 +557,36 @@ def test_coaptation_on_exact_sides_in_a_chart_models_layout(shape):
         assert abs(got[f"{pre} height ({key})"] - v) < bound, key
     if billow:  # low, as said: the bias has a sign
         assert all(got[f"{pre} height ({k})"] < stats[k] - 0.1 for k in ("mean", "max", "50th percentile"))
+
+
+def test_lines_not_carried_on_across_a_contact_nearer_the_commissure():
+    """Exact sides with the anterior leaflet's columns 1.0-2.6 mm from its chart's first
+    column standing off the posterior: the contact splits there, a short run by the
+    commissure and the main run beyond the break, its end within two thicknesses and one
+    feature of the chart's edge. The main run is carried on at its other end only: across
+    the short run its lines would run over that run's (`coaptation._to_commissures`)."""
+    from MitralGeomLib.coaptation import _free_edge_rim, contact_tolerance
+    from MitralGeomLib.leaflet_rims import arclength
+
+    tr = make_closed_phantom(FAMILY["default"], n_s=60, n_t=120, n_cap=8).truth
+    surfaces, grids = {}, {}
+    for name, leaf in tr.leaflets.items():
+        surfaces[name], grids[name] = _chart_layout_sides(leaf, thinned=range(4, 11) if name == "anterior" else ())
+    tol = contact_tolerance(float(np.median(surfaces["anterior"]["medial"].point_data["thickness"])))
+    lines = {}
+    got = coaptation_measurements(surfaces, grids, tr.neighbours, tol, lines, feature_mm=1.5)
+    runs = lines[("anterior", "posterior")].base_runs
+    rim = _free_edge_rim(surfaces["anterior"], grids["anterior"])
+    assert len(runs) == 2
+    short, main = runs
+    print(f"\nshort run {arclength(short)[-1]:.2f} mm, main {arclength(main)[-1]:.2f} mm; main's ends from the corners: "
+          f"{np.linalg.norm(main[0] - rim[0]):.2f}, {np.linalg.norm(main[-1] - rim[-1]):.2f} mm")
+    assert np.linalg.norm(short[0] - rim[0]) < np.linalg.norm(main[0] - rim[0])  # the short run by the first corner
+    # not carried on towards the first corner: it starts past the break, beyond the short run
+    assert np.linalg.norm(main[0] - rim[0]) > 2.5
+    assert np.linalg.norm(main[0] - short[-1]) > 1.0
+    # carried on at the other end
+    assert got["Coaptation anterior - posterior base line extrapolated length"] > 1.0
 
 
 def test_parting_rate_and_the_base_lines_uncertainty():
