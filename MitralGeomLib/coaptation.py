@@ -46,7 +46,8 @@ tolerance, an open or partly open valve, the pair's only row), "... height
 (min|mean|max)" and its 10th-90th percentiles, the height being SlicerHeart's: from points
 evenly spaced along the base line the distance to the closest point of the margin line;
 "... height uncertainty" how far the base line, and so each height, may be off for the
-modelled sides' own error (`height_uncertainty`).
+modelled sides' own error (`height_uncertainty`), and "... area uncertainty" how far the
+area may be off for it (the band between the lines: that times the base line's length).
 Where a third leaflet meets a pair (the centre of a three-leaflet valve) the two part side
 by side, the gap growing faster across the columns than up them (`_across`); the columns
 there may enter the contact from the side, their base points far down the band: those
@@ -898,7 +899,7 @@ def coaptation_measurements(surfaces: dict, grids: dict, pairs, tolerance_mm: fl
     ``anchor_mm``: see `coaptation_pair`.
     ``side_error_mm``: per leaflet name, how far (mm) its modelled sides may lie from the
     true ones (a model's mean distance from its input); given, each touching pair also
-    has "... height uncertainty" (`height_uncertainty`).
+    has "... height uncertainty" (`height_uncertainty`) and "... area uncertainty".
     ``feature_mm``: see `coaptation_pair`."""
     out = {}
     leaves = cache if cache is not None else {}
@@ -925,9 +926,12 @@ def coaptation_measurements(surfaces: dict, grids: dict, pairs, tolerance_mm: fl
         out[f"{pre} base line extrapolated length"] = got["carried"]
         out[f"{pre} leaflet distance (median)"] = got["gap"]
         if side_error_mm is not None:
-            out[f"{pre} height uncertainty"] = height_uncertainty(side_error_mm[n1], side_error_mm[n2],
-                                                                  got["parting_rates"], got["floors"],
-                                                                  tolerance_mm)
+            within = height_uncertainty(side_error_mm[n1], side_error_mm[n2], got["parting_rates"], got["floors"],
+                                        tolerance_mm)
+            out[f"{pre} height uncertainty"] = within
+            # the area is the band's between the lines: a base line off by that along the
+            # band moves it by about as much times the line's length
+            out[f"{pre} area uncertainty"] = within * out[f"{pre} base line length"]
         h = got["heights"]
         for stat in ("min", "mean", "max"):
             out[f"{pre} height ({stat})"] = float(getattr(np, stat)(h))

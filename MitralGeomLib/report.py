@@ -286,11 +286,14 @@ def coaptation_figure(plt, model, directory: Path) -> Path | None:
                 ax.plot(deep[0], deep[j], "kv", ms=7, label="notch (tenting height)")
         # the heights as good as the base line, for the model's own error
         within = coapt.get(f"{pre} height uncertainty")
+        known = within is not None and np.isfinite(within)
+        area_within = coapt.get(f"{pre} area uncertainty", np.nan)
         title = (f"coaptation: base line {coapt[f'{pre} base line length']:.1f} mm "
                  f"({coapt[f'{pre} base line extrapolated length']:.1f} carried on to the commissures), "
                  f"mean height {coapt[f'{pre} height (mean)']:.2f} mm"
-                 f"{'' if within is None or not np.isfinite(within) else f' (heights to ±{within:.2f} mm)'}, "
-                 f"area {coapt[f'{pre} area (3D)']:.1f} mm^2")
+                 f"{f' (heights to ±{within:.2f} mm)' if known else ''}, "
+                 f"area {coapt[f'{pre} area (3D)']:.1f} mm^2"
+                 f"{f' (±{area_within:.0f} mm^2)' if known else ''}")
     else:
         sides = [np.vstack([surf[f"{n}/atrial"].points, surf[f"{n}/ventricular"].points]) for n in names]
         d, i = cKDTree(sides[1]).query(sides[0])
@@ -455,7 +458,7 @@ def coaptation_notes(meas: dict) -> list[str]:
                              "no column's parting from the neighbour could be followed (nothing says how fast the "
                              "gap opens above the base line). Read them with care.")
             elif value >= mean:
-                notes.append(f"{pre[len('Coaptation '):]}: the coaptation heights are not resolved. Their base line "
+                notes.append(f"{pre[len('Coaptation '):]}: the coaptation heights and area are not resolved. Their base line "
                              f"may lie {value:.2f} mm off for the model's own error (the leaflets part at a grazing "
                              "angle, so hundredths of a millimetre in the sides move it by tenths), as much as the "
                              f"mean height ({mean:.2f} mm) itself. A finer, less noisy surface narrows it.")

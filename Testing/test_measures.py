@@ -960,6 +960,9 @@ def test_closed_family_analysed_coaptation_and_tenting(shape):
     assert within < 0.5 and all(abs(got[k] - v) <= within for k, (v, _) in want.items()
                                  if " height (" in k and "(min)" not in k and "(10th" not in k)
     assert abs(got["Tenting height"] - want["Tenting height"][0]) <= got["Tenting height uncertainty"] == within
+    # the area within the base line's uncertainty times its length (at most 0.52 of it:
+    # the short band's +9.7%)
+    assert abs(got[f"{pre} area (3D)"] - band["area (3D)"]) <= got[f"{pre} area uncertainty"]
     assert not any("not resolved" in n for n in coaptation_notes(got))
     # carried on at both commissures, each from two thicknesses in (the leaflets are about
     # 1 mm thick) past the contact's last 0.25-0.75 mm short of the chart's edge: measured
@@ -984,7 +987,8 @@ def test_report_notes_on_the_coaptation_rows():
                 f"{pre} height (mean)": 2.5, "Tenting height": 6.0, "Tenting height uncertainty": 9.0}
     assert coaptation_notes({**touching, f"{pre} height uncertainty": 0.6}) == []
     notes = coaptation_notes({**touching, f"{pre} height uncertainty": 2.5})
-    assert len(notes) == 1 and notes[0].startswith("anterior - posterior: the coaptation heights are not resolved")
+    assert len(notes) == 1
+    assert notes[0].startswith("anterior - posterior: the coaptation heights and area are not resolved")
     assert "2.50 mm off" in notes[0]
     notes = coaptation_notes({**touching, f"{pre} height uncertainty": float("nan")})
     assert len(notes) == 1 and "is not known" in notes[0]
@@ -1045,6 +1049,11 @@ def test_coaptation_heights_within_their_stated_uncertainty(case):
     ratio = {k: got[f"{pre} {k}"] / band[k] - 1 for k in ("base line length", "margin line length")}
     print("  lines against the band's:", {k: round(v, 3) for k, v in ratio.items()})
     assert abs(ratio["margin line length"]) < 0.02 and -0.02 < ratio["base line length"] < 0.1
+    # the area, a band between the lines, within the base line's uncertainty times its
+    # length (through the thirty: always too large, +1.0 to +15.0 mm^2, at most 0.39 of it)
+    area_within = got[f"{pre} area uncertainty"]
+    assert area_within == pytest.approx(within * got[f"{pre} base line length"])
+    assert abs(got[f"{pre} area (3D)"] - band["area (3D)"]) <= area_within
 
 
 @pytest.mark.parametrize("shape", ["partly_open", "open"])
@@ -1139,6 +1148,7 @@ def test_a_central_coaptation_gap_is_not_bridged(tmp_path):
     facts = read_png(coaptation_figure(pyplot(), model, tmp_path))[0]
     assert f"base line {got[f'{pre} base line length']:.1f} mm" in facts["title"]
     assert f"(heights to ±{got[f'{pre} height uncertainty']:.2f} mm)" in facts["title"]
+    assert f"area {got[f'{pre} area (3D)']:.1f} mm^2 (±{got[f'{pre} area uncertainty']:.0f} mm^2)" in facts["title"]
     plan = facts["panels"][0]
     assert plan["title"] == "seen from the atrium" and plan["xlabel"] == "valve frame x (mm)"
     assert plan["legend"].count("coaptation base line") == 1 and "notch (tenting height)" in plan["legend"]
@@ -1396,7 +1406,11 @@ def test_mvtool_sample_every_quantity_physiological(tee_sample):
     # off, more than the mean height (0.55 mm). The report says the heights are not
     # resolved (on the closed phantoms' fine meshes, where they are, it does not)
     assert got[f"{pre} height uncertainty"] > got[f"{pre} height (mean)"]
-    assert any(n.startswith("anterior - posterior: the coaptation heights are not resolved") for n in coaptation_notes(got))
+    # and the area (a band that much along the base line) not either
+    assert got[f"{pre} area uncertainty"] == pytest.approx(got[f"{pre} height uncertainty"]
+                                                           * got[f"{pre} base line length"])
+    assert got[f"{pre} area uncertainty"] > got[f"{pre} area (3D)"]
+    assert any(n.startswith("anterior - posterior: the coaptation heights and area are not resolved") for n in coaptation_notes(got))
 
 
 @pytest.mark.parametrize("sample", ["008_00_gt", "008_00_pred"])
