@@ -289,7 +289,7 @@ def coaptation_figure(plt, model, directory: Path) -> Path | None:
         known = within is not None and np.isfinite(within)
         area_within = coapt.get(f"{pre} area uncertainty", np.nan)
         title = (f"coaptation: base line {coapt[f'{pre} base line length']:.1f} mm "
-                 f"({coapt[f'{pre} base line extrapolated length']:.1f} carried on to the commissures), "
+                 f"({coapt[f'{pre} base line extrapolated length']:.1f} carried on to the commissures),\n"
                  f"mean height {coapt[f'{pre} height (mean)']:.2f} mm"
                  f"{f' (heights to ±{within:.2f} mm)' if known else ''}, "
                  f"area {coapt[f'{pre} area (3D)']:.1f} mm^2"
