@@ -32,11 +32,11 @@ two thicknesses before that (and, its sides resolving nothing finer than its fea
 size, over one feature more), so where the contact runs to within that of the chart's
 first or last columns (and no other contact lies nearer the commissure) the two lines,
 less the unsure points, run on to the plane through the commissure (the corner where the
-free edge meets the commissural edge) across them: the
-margin straight, the base line in its own direction but kept on the band, following the
-margin's curve (`_to_commissures`; "... base line extrapolated length" says how much of
-the base line that is); a break in the contact whose base points lie within a thickness
-of each other does not split the lines.
+free edge meets the commissural edge) across them: the margin straight, the base line in
+its own direction but kept on the band, following the margin's curve (`_to_commissures`;
+"... base line extrapolated length" says how much of the base line that is); a break in
+the contact whose base points lie within a thickness of each other does not split the
+lines.
 "Coaptation <L1> - <L2> area (3D)" (the mean of the contact areas on both leaflets, and
 the band the lines are carried on over at the commissures),
 "... base line length", "... margin line length" (along the touching columns),
@@ -667,15 +667,16 @@ def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, rim: np.nda
     `Settings.chart_feature_mm`), so that rounding reaches about one feature further in.
     At the default 1.5 mm feature, on meshes as they come (FE resolution with noise),
     contacts ended up to 2.9 mm from the chart's edge, against 1.0 mm at 0.75 mm; not
-    carried on, the lines came out 3-8% short and the mean heights 0.26-0.32 mm high. A gap
-    the leaflets really leave at a commissure, if no longer than that, is not told from
-    the model's edge and is bridged.
+    carried on, the lines came out 3-8% short and the mean heights 0.26-0.32 mm high. A
+    gap the leaflets really leave at a commissure, if no longer than that, is not told
+    from the model's edge and is bridged.
 
     So the base line's last two thicknesses are dropped, and the margin's columns within
     two thicknesses of the end whose contact does not reach the rim (unless none of the
     run's does); each line then runs on (the base line in its direction over the four
-    thicknesses before, the margin, which follows the rim, over two) to the plane through the corner where the free edge meets the commissural edge
-    (the rim's end), across that direction: the margin straight, the base line kept on
+    thicknesses before, the margin, which follows the rim, over two) to the plane through
+    the corner where the free edge meets the commissural edge (the rim's end), across
+    that direction: the margin straight, the base line kept on
     the band (`_along_the_band`; the band's up direction the sum of the margin-to-base
     chords of the columns two to three thicknesses from the run's end, about where the
     base line's last point kept lies, so a taller band there counts more than a contact

@@ -458,10 +458,11 @@ def coaptation_notes(meas: dict) -> list[str]:
                              "no column's parting from the neighbour could be followed (nothing says how fast the "
                              "gap opens above the base line). Read them with care.")
             elif value >= mean:
-                notes.append(f"{pre[len('Coaptation '):]}: the coaptation heights and area are not resolved. Their base line "
-                             f"may lie {value:.2f} mm off for the model's own error (the leaflets part at a grazing "
-                             "angle, so hundredths of a millimetre in the sides move it by tenths), as much as the "
-                             f"mean height ({mean:.2f} mm) itself. A finer, less noisy surface narrows it.")
+                notes.append(f"{pre[len('Coaptation '):]}: the coaptation heights and area are not resolved. "
+                             f"Their base line may lie {value:.2f} mm off for the model's own error (the leaflets "
+                             "part at a grazing angle, so hundredths of a millimetre in the sides move it by "
+                             f"tenths), as much as the mean height ({mean:.2f} mm) itself. A finer, less noisy "
+                             "surface narrows it.")
     return notes
 
 

@@ -344,6 +344,17 @@ def _columns(js, base_z, margin_z, at_rim, step=0.25):
             for j, bz, mz, r in zip(js, base_z, margin_z, at_rim, strict=True)]
 
 
+def _lines_of(run):
+    """A run's base and margin points ((K, 3) each), as `coaptation_pair` hands them on."""
+    return np.array([f[1] for f in run]), np.array([f[2] for f in run])
+
+
+def _flat_run(js):
+    """A level contact over columns ``js`` (`_columns`), its base at z = 0, its margin at
+    z = -2 on the rim."""
+    return _columns(js, np.zeros(len(js)), np.full(len(js), -2.0), np.ones(len(js)))
+
+
 def test_coaptation_lines_carried_on_to_the_commissures():
     """Lines ending by a chart's edge run on straight (on a straight band), less their
     unsure ends, to the plane through the corner; lines ending away from it are left as
@@ -371,7 +382,7 @@ def test_coaptation_lines_carried_on_to_the_commissures():
     short_by_the_end[-12:] = False  # the last 3 mm stop short of the rim
     for at_rim, trimmed in ((np.ones(len(js), bool), 0), (np.zeros(len(js), bool), 0), (short_by_the_end, 9)):
         run = _columns(js, rise, np.full(len(js), -2.0), at_rim)
-        base, margin = np.array([f[1] for f in run]), np.array([f[2] for f in run])
+        base, margin = _lines_of(run)
         b, m, carried, ends = _to_commissures(run, base, margin, rim, thick)
         assert ends == ((True, True), (True, True))
         for got_line, z in ((b, 0.0), (m, -2.0)):
@@ -387,28 +398,30 @@ def test_coaptation_lines_carried_on_to_the_commissures():
     zigzag[[-2, -4, -7, 1, 3]] = False  # 0.25-1.5 mm from the ends
     zigzag[60] = False  # mid-chart: kept
     run = _columns(js, rise, np.where(zigzag, -2.0, -1.5), zigzag)  # those stop 0.5 mm higher
-    base, margin = np.array([f[1] for f in run]), np.array([f[2] for f in run])
+    base, margin = _lines_of(run)
     _, m, _, _ = _to_commissures(run, base, margin, rim, thick)
     assert len(m) == len(margin) - 5 + 2 and np.sum(m[:, 2] == -1.5) == 1  # only the mid-chart one
     # a run ending 1.5 mm (one and a half thicknesses) from the chart's first column: carried on
-    run = _columns(js[4:], np.zeros(len(js) - 4), np.full(len(js) - 4, -2.0), np.ones(len(js) - 4))
-    base, margin = np.array([f[1] for f in run]), np.array([f[2] for f in run])
+    run = _flat_run(js[4:])
+    base, margin = _lines_of(run)
     b, m, _, ends = _to_commissures(run, base, margin, rim, thick)
     assert b[0, 0] == pytest.approx(0.0) and m[0, 0] == pytest.approx(0.0) and ends[0] == (True, True)
     # ... but not where another run lies between it and that column (`coaptation_pair`)
     b, m, _, ends = _to_commissures(run, base, margin, rim, thick, open_ends=(False, True))
-    assert np.allclose(b[0], base[0]) and np.allclose(m[0], margin[0]) and ends == ((False, False), (True, True))
-    # a run ending 3.5 mm (three and a half thicknesses) from the chart's first column: left as found there
-    run = _columns(js[12:], np.zeros(len(js) - 12), np.full(len(js) - 12, -2.0), np.ones(len(js) - 12))
-    base, margin = np.array([f[1] for f in run]), np.array([f[2] for f in run])
+    assert np.allclose(b[0], base[0]) and np.allclose(m[0], margin[0])
+    assert ends == ((False, False), (True, True))
+    # a run ending 3.5 mm (three and a half thicknesses) from the chart's first column: left
+    # as found there
+    run = _flat_run(js[12:])
+    base, margin = _lines_of(run)
     b, m, _, ends = _to_commissures(run, base, margin, rim, thick)
     assert np.allclose(b[0], base[0]) and np.allclose(m[0], margin[0]) and b[-1, 0] == pytest.approx(30.0)
     assert ends[0] == (False, False) and ends[1] == (True, True)
     # a model resolving 1.5 mm features is unsure of its sides one feature further in: a run
     # ending 3 mm from that column carried on there, one ending 4.5 mm not
     for first, carried_on in ((10, True), (16, False)):
-        run = _columns(js[first:], np.zeros(len(js) - first), np.full(len(js) - first, -2.0), np.ones(len(js) - first))
-        base, margin = np.array([f[1] for f in run]), np.array([f[2] for f in run])
+        run = _flat_run(js[first:])
+        base, margin = _lines_of(run)
         b, m, _, ends = _to_commissures(run, base, margin, rim, thick, feature_mm=1.5)
         assert ends[0] == (carried_on, carried_on) and ends[1] == (True, True)
         assert (b[0, 0] == pytest.approx(0.0)) if carried_on else np.allclose(b[0], base[0])
@@ -436,7 +449,7 @@ def test_base_line_carried_on_along_a_curving_band():
     rim, js = _on_cylinder(R, angle, -3.0), np.arange(2, 119)
     run = [(int(j), b, m, 0.0, np.array([0.0, 0.0, -1.0]), False, True)
            for j, b, m in zip(js, _on_cylinder(R, angle[js], 0.0), _on_cylinder(R, angle[js], -2.0), strict=True)]
-    base, margin = np.array([f[1] for f in run]), np.array([f[2] for f in run])
+    base, margin = _lines_of(run)
     b, m, carried, ends = _to_commissures(run, base, margin, rim, thick)
     assert ends == ((True, True), (True, True))
     # on the cylinder and level (the margin's own straight last 0.5 mm, and the base line's
@@ -579,8 +592,8 @@ def test_lines_not_carried_on_across_a_contact_nearer_the_commissure():
     rim = _free_edge_rim(surfaces["anterior"], grids["anterior"])
     assert len(runs) == 2
     short, main = runs
-    print(f"\nshort run {arclength(short)[-1]:.2f} mm, main {arclength(main)[-1]:.2f} mm; main's ends from the corners: "
-          f"{np.linalg.norm(main[0] - rim[0]):.2f}, {np.linalg.norm(main[-1] - rim[-1]):.2f} mm")
+    print(f"\nshort run {arclength(short)[-1]:.2f} mm, main {arclength(main)[-1]:.2f} mm; main's ends from the "
+          f"corners: {np.linalg.norm(main[0] - rim[0]):.2f}, {np.linalg.norm(main[-1] - rim[-1]):.2f} mm")
     assert np.linalg.norm(short[0] - rim[0]) < np.linalg.norm(main[0] - rim[0])  # the short run by the first corner
     # not carried on towards the first corner: it starts past the break, beyond the short run
     assert np.linalg.norm(main[0] - rim[0]) > 2.5
@@ -1107,9 +1120,9 @@ def test_a_central_coaptation_gap_is_not_bridged(tmp_path):
     against 8.1, the lowest height 0.35 mm against 0.50. Each run's commissural end lies
     in the two thicknesses and one feature by the chart's edge that the model is unsure
     of, and, the run being too short to carry on, is used as found: there one run's
-    heights dip to 0.35 mm and rise again to 1.05, where the other's fall to 0.50 (before the thickness was
-    bounded by the side-to-side distance, `leaflets._fit_leaflet`, they were 0.78 and
-    0.57 mm)."""
+    heights dip to 0.35 mm and rise again to 1.05, where the other's fall to 0.50 (before
+    the thickness was bounded by the side-to-side distance, `leaflets._fit_leaflet`, they
+    were 0.78 and 0.57 mm)."""
     from dataclasses import replace
 
     from MitralGeomLib.coaptation import contact_tolerance
@@ -1410,7 +1423,8 @@ def test_mvtool_sample_every_quantity_physiological(tee_sample):
     assert got[f"{pre} area uncertainty"] == pytest.approx(got[f"{pre} height uncertainty"]
                                                            * got[f"{pre} base line length"])
     assert got[f"{pre} area uncertainty"] > got[f"{pre} area (3D)"]
-    assert any(n.startswith("anterior - posterior: the coaptation heights and area are not resolved") for n in coaptation_notes(got))
+    assert any(n.startswith("anterior - posterior: the coaptation heights and area are not resolved")
+               for n in coaptation_notes(got))
 
 
 @pytest.mark.parametrize("sample", ["008_00_gt", "008_00_pred"])
