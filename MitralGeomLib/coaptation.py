@@ -48,11 +48,12 @@ evenly spaced along the base line the distance to the closest point of the margi
 "... height uncertainty" how far the base line, and so each height, may be off for the
 modelled sides' own error (`height_uncertainty`), and "... area uncertainty" how far the
 area may be off for it (the band between the lines: that times the base line's length).
-Where a third leaflet meets a pair (the centre of a three-leaflet valve) the two part side
-by side, the gap growing faster across the columns than up them (`_across`); the columns
-there may enter the contact from the side, their base points far down the band: those
-points are no notch for the tenting height, and at the run's end towards the centre they
-are not on the base line either (`_off_the_side`; the margin keeps them).
+Where a contact ends other than at a commissure (a third leaflet meeting the pair at the
+centre of a three-leaflet valve, a gap between the leaflets) the two part side by side,
+the gap growing faster across the columns than up them (`_across`); the columns there may
+enter the contact from the side, their base points far down the band: those points are no
+notch for the tenting height, and at such an end of a run they are not on the base line
+either (`_off_the_side`; the margin keeps them).
 """
 
 from __future__ import annotations
@@ -541,17 +542,35 @@ def _column_runs(found: list, join_mm: float = 0.0) -> list:
     return np.split(np.arange(len(found)), np.flatnonzero(breaks) + 1)
 
 
-def _off_the_side(run: list, cols: int) -> list:
-    """The touching columns of one run less, at its end towards the valve's centre (the end
-    farther from the chart's commissural edges, columns 0 and ``cols`` - 1), those that
-    enter the contact from the side (`_across`). Where a third leaflet meets the pair the
-    contact ends on a side running down the band; columns crossing that side have their
-    tops on it, far down the band, not on the base line."""
-    from_edge = [min(run[i][0], cols - 1 - run[i][0]) for i in (0, -1)]
-    kept = list(run[::-1]) if from_edge[0] > from_edge[1] else list(run)
-    while kept and kept[-1][5]:
-        kept.pop()
-    return sorted(kept, key=lambda f: f[0])
+def _at_commissures(run: list, edge: np.ndarray, thickness_mm: float, feature_mm: float = 0.0,
+                    open_ends: tuple = (True, True)) -> tuple:
+    """Whether the run of touching columns ``run`` ends at a commissure, at its start and
+    at its end: within two thicknesses and one feature ``feature_mm`` (along the chart's
+    last row ``edge``, the free edge) of the chart's first or last column, the stretch
+    where a chart model is unsure of its sides (`_to_commissures`), with no other run
+    between (``open_ends``, see there). Elsewhere the contact ends because the leaflets
+    part: at a gap between them, or where a third leaflet meets the pair."""
+    along = arclength(edge)
+    to_edge = (along[run[0][0]], along[-1] - along[run[-1][0]])
+    return tuple(bool(open_ends[k] and to_edge[k] <= 2.0 * thickness_mm + feature_mm) for k in (0, 1))
+
+
+def _off_the_side(run: list, at_commissures: tuple) -> list:
+    """The touching columns of one run less, at each end that is not at a commissure
+    (`_at_commissures`: start, end), those that enter the contact from the side
+    (`_across`). Where the leaflets part side by side (at a gap between them, or where a
+    third leaflet meets the pair) the contact ends on a side running down the band;
+    columns crossing that side have their tops on it, far down the band, not on the base
+    line, which would run down that side (on gaps 5-8 mm long by a commissure: base lines
+    7-21% long, mean heights up to 0.24 mm low)."""
+    start, stop = 0, len(run)
+    if not at_commissures[1]:
+        while stop > start and run[stop - 1][5]:
+            stop -= 1
+    if not at_commissures[0]:
+        while start < stop and run[start][5]:
+            start += 1
+    return list(run[start:stop])
 
 
 def _straight_on(curve: np.ndarray, corner: np.ndarray, drop_mm: float, over_mm: float) -> tuple[np.ndarray, float]:
@@ -647,12 +666,12 @@ def _free_edge_rim(surfaces: dict, grid: tuple[int, int]) -> np.ndarray | None:
 def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, rim: np.ndarray,
                     thickness_mm: float, feature_mm: float = 0.0,
                     open_ends: tuple = (True, True)) -> tuple[np.ndarray, np.ndarray, float, tuple]:
-    """A run's base and margin lines carried on to the commissures where the run ends
-    within two thicknesses and one feature ``feature_mm`` (along the free edge's rim
-    ``rim``, `_free_edge_rim`) of the chart's first or last column, the stretch where the
-    model is unsure of its sides (below); the length of base line carried on (mm); and,
-    at the lines' start and at their end, whether the base line and whether the margin
-    were carried on there. Not towards an end whose ``open_ends`` entry (start, end) is
+    """A run's base and margin lines carried on to the commissures where the run ends at
+    one (`_at_commissures`): within two thicknesses and one feature ``feature_mm`` (along
+    the free edge's rim ``rim``, `_free_edge_rim`) of the chart's first or last column,
+    the stretch where the model is unsure of its sides (below); the length of base line
+    carried on (mm); and, at the lines' start and at their end, whether the base line and
+    whether the margin were carried on there. Not towards an end whose ``open_ends`` entry (start, end) is
     False: another run of touching columns lies between it and the chart's edge, the
     leaflets touching again nearer the commissure (so the columns between part, or the
     model is wrong there), and carried on, the lines would run over that run's. Such a run
@@ -681,17 +700,17 @@ def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, rim: np.nda
     chords of the columns two to three thicknesses from the run's end, about where the
     base line's last point kept lies, so a taller band there counts more than a contact
     with next to no height). A base line shorter than those six thicknesses is left as
-    found. (Where a third leaflet meets the pair, at a three-leaflet valve's centre, the
-    contact ends mid-chart: not carried on there.)
+    found. (Where the contact ends mid-chart, at a gap or where a third leaflet meets the
+    pair, it is not carried on there.)
     """
     carried, ends = 0.0, [(False, False), (False, False)]
     if len(base) < 2 or arclength(base)[-1] < 6.0 * thickness_mm:
         return base, margin, carried, tuple(ends)
     along_rim = arclength(rim)
+    at = _at_commissures(run, rim, thickness_mm, feature_mm, open_ends)
     for last in (True, False):
         cs = run if last else run[::-1]
-        to_edge = along_rim[-1] - along_rim[cs[-1][0]] if last else along_rim[cs[-1][0]]
-        if to_edge > 2.0 * thickness_mm + feature_mm or not open_ends[int(last)]:
+        if not at[int(last)]:
             continue
         corner = rim[-1] if last else rim[0]
         b, m = (base, margin) if last else (base[::-1], margin[::-1])
@@ -719,8 +738,8 @@ def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, rim: np.nda
     return base, margin, carried, tuple(ends)
 
 
-def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool = False,
-                    anchor_mm: float | None = None, feature_mm: float = 0.0) -> dict | None:
+def coaptation_pair(first: dict, second: dict, tolerance_mm: float, anchor_mm: float | None = None,
+                    feature_mm: float = 0.0) -> dict | None:
     """Coaptation of two neighbouring leaflets modelled over charts, or None without contact.
 
     Parameters
@@ -732,10 +751,6 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
         (rows, columns).
     tolerance_mm : float
         Contact distance (`contact_tolerance`).
-    centre : bool
-        Whether a third leaflet meets the pair at one end of their contact (the centre of
-        a three-leaflet valve): the base line stops where the contact's side runs down
-        the band there (`_off_the_side`).
     anchor_mm : float, optional
         A tighter distance a column's contact must come within somewhere (the model's own
         tolerance, when ``tolerance_mm`` is widened to a leaflet thickness for a
@@ -750,8 +765,10 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
     -------
     dict with "base_runs", "margin_runs" (the first leaflet's base and margin lines, [(K,
     3), ...], split where columns do not touch and their base points lie more than a
-    thickness apart; through the touching columns' base (smoothed) and margin points,
-    carried on to the commissures on a chart model's surfaces, `_to_commissures`), "base",
+    thickness apart; through the touching columns' base (smoothed; less, at a run's end
+    not at a commissure, the columns entering the contact from the side, `_off_the_side`)
+    and margin points, carried on to the commissures on a chart model's surfaces,
+    `_to_commissures`), "base",
     "margin" (those joined), "carried" (mm, the length of base line carried on), "area"
     (mm*mm, the mean over both leaflets, and the band the lines are carried on over),
     "notch" (the base points where the columns part over the crest, not side by side:
@@ -782,21 +799,25 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, centre: bool
     thick = float(np.median(first["surfaces"]["medial"].point_data["thickness"]))
     half = 0.5 * thick
     rim = first["rim"]
+    # the free edge, along which a run's distance from the commissures is measured: the
+    # rim's row, or on sides that end at their own edges their last row
+    rows, cols = first["grid"]
+    edge = rim if rim is not None else first["surfaces"]["medial"].points.reshape(rows, cols, 3)[-1]
     base_runs, margin_runs, over_crest, carried, end_area = [], [], [], 0.0, 0.0
     parts = _column_runs(found, thick)
     for order, part in enumerate(parts):
         run = [found[i] for i in part]
-        over = _off_the_side(run, first["grid"][1]) if centre else run
+        # not across another run's columns, nearer the commissure: the leaflets touch
+        # again there, so the columns between part (or the model is wrong there)
+        open_ends = (order == 0, order == len(parts) - 1)
+        over = _off_the_side(run, _at_commissures(run, edge, thick, feature_mm, open_ends))
         over_crest.extend(over)
         margin = np.array([f[2] for f in run])
         if over:
             base = np.array([f[1] for f in over])
             base = smooth_arc(base, half) if len(base) >= 5 else base
             if rim is not None:
-                # not across another run's columns, nearer the commissure: the leaflets touch
-                # again there, so the columns between part (or the model is wrong there)
-                base, margin, added, ends = _to_commissures(run, base, margin, rim, thick, feature_mm,
-                                                            (order == 0, order == len(parts) - 1))
+                base, margin, added, ends = _to_commissures(run, base, margin, rim, thick, feature_mm, open_ends)
                 carried += added
                 # the band the lines are carried on over, from the end columns to the lines' ends
                 for k, f, (base_on, margin_on) in ((0, run[0], ends[0]), (-1, run[-1], ends[1])):
@@ -909,9 +930,7 @@ def coaptation_measurements(surfaces: dict, grids: dict, pairs, tolerance_mm: fl
             raise InputError(f"no leaflet {n1!r} or {n2!r}; leaflets: {sorted(surfaces)}.")
         for name in (n1, n2):
             leaves.setdefault(name, {"surfaces": surfaces[name], "grid": grids[name]})
-        # a third leaflet meets the pair where the first leaflet has another neighbour
-        centre = sum(n1 in p for p in pairs) > 1
-        got = coaptation_pair(leaves[n1], leaves[n2], tolerance_mm, centre, anchor_mm, feature_mm)
+        got = coaptation_pair(leaves[n1], leaves[n2], tolerance_mm, anchor_mm, feature_mm)
         pre = f"Coaptation {n1} - {n2}"
         # how close the two come: with no contact the only row, saying how far apart
         out[f"{pre} leaflet distance (min)"] = closest_distance(leaves[n1], leaves[n2])

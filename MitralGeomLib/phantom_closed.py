@@ -104,6 +104,12 @@ class ClosedValveShape:
         stand this much further apart over the middle half of each leaflet's chart t,
         parallel (the same gap top to bottom); none over the commissural fifths, and the
         gap opens smoothly between.
+    commissural_gap_mm, commissural_gap_length_mm : float
+        A gap at one commissure (two leaflets; as where a commissure fails to close): the
+        bands stand ``commissural_gap_mm`` further apart, parallel, over the last
+        ``commissural_gap_length_mm`` of the coaptation line (measured along its chord)
+        before the first commissure (``commissure_angles[0]``; the anterior leaflet's t = 0
+        end), the gap opening smoothly over the two millimetres before that. 0: none.
     thickness_mm, thickness_edge_mm, thickness_belly_mm : float
         Thickness T(s, t) = thickness_mm + thickness_edge_mm s + thickness_belly_mm sin(pi t),
         measured along the mid-sheet normal; thickness_edge_mm >= 0 (thicker at the free
@@ -129,6 +135,8 @@ class ClosedValveShape:
     open_gap_mm: float = 0.75
     open_edge_mm: float = 3.0
     central_gap_mm: float = 0.0
+    commissural_gap_mm: float = 0.0
+    commissural_gap_length_mm: float = 0.0
     thickness_mm: float = 0.7
     thickness_edge_mm: float = 0.35
     thickness_belly_mm: float = 0.15
@@ -180,6 +188,15 @@ class ClosedValveShape:
         need(self.central_gap_mm >= 0 and (self.central_gap_mm == 0 or self.n_leaflets == 2),
              f"central_gap_mm must be >= 0, and is for two leaflets only; got {self.central_gap_mm} with "
              f"{self.n_leaflets} leaflets.")
+        need(self.commissural_gap_mm >= 0 and self.commissural_gap_length_mm >= 0
+             and (self.commissural_gap_mm == 0 or self.n_leaflets == 2),
+             "commissural_gap_mm and commissural_gap_length_mm must be >= 0, and a commissural gap is for "
+             f"two leaflets only; got {self.commissural_gap_mm}, {self.commissural_gap_length_mm} with "
+             f"{self.n_leaflets} leaflets.")
+        need(self.commissural_gap_length_mm <= 0.4 * self.commissural_diameter_mm,
+             "commissural_gap_length_mm must leave the leaflets touching over the middle: at most 0.4 of "
+             f"commissural_diameter_mm ({0.4 * self.commissural_diameter_mm:.1f} mm), got "
+             f"{self.commissural_gap_length_mm}.")
         need(self.thickness_mm > 0 and self.thickness_edge_mm >= 0
              and self.thickness_mm - abs(self.thickness_belly_mm) > 0.05,
              "the thickness must stay positive and grow towards the free edge: thickness_mm > 0, "
@@ -328,11 +345,23 @@ class _LeafletGeometry:
         ztop = -sh.coaptation_depth_mm * taper + self.z_comm[end] * (1.0 - taper)
         return B, n, H, ztop
 
-    def central_retreat(self, t):
-        """Each leaflet's share (mm) of the central coaptation gap at chart t: half the
-        gap over the middle half of t, none within a fifth of either commissure."""
-        x = np.clip((0.3 - np.abs(np.asarray(t, float) - 0.5)) / 0.05, 0.0, 1.0)
-        return 0.5 * self.shape.central_gap_mm * x * x * (3.0 - 2.0 * x)
+    def retreat(self, t):
+        """Each leaflet's share (mm) of the coaptation gaps at chart t: half the central
+        gap over the middle half of t, none within a fifth of either commissure; half the
+        commissural gap over its length from the contact curve's end by the first
+        commissure (along the chord: xi), opening over the two millimetres before."""
+        t = np.asarray(t, float)
+        x = np.clip((0.3 - np.abs(t - 0.5)) / 0.05, 0.0, 1.0)
+        central = 0.5 * self.shape.central_gap_mm * x * x * (3.0 - 2.0 * x)
+        if self.shape.commissural_gap_mm == 0:
+            return central
+        c = self.curve
+        # the leaflets share the line but run it opposite ways: its end by the first commissure
+        first = self.shape.ring(self.shape.commissures()[0])[:2]
+        ends = c.at(np.array([c.xi0, c.xi1]))[0][:, :2]
+        end = c.xi0 if np.linalg.norm(ends[0] - first) <= np.linalg.norm(ends[1] - first) else c.xi1
+        y = np.clip((self.shape.commissural_gap_length_mm + 2.0 - np.abs(self.xi(t) - end)) / 2.0, 0.0, 1.0)
+        return central + 0.5 * self.shape.commissural_gap_mm * y * y * (3.0 - 2.0 * y)
 
     def _profile(self, t):
         B, n, H, ztop = self.band_frame(t)
@@ -361,7 +390,7 @@ class _LeafletGeometry:
         # (in units of the central band height), so its bend is the same along the band
         v = (s - sb) / (1.0 - sb)
         depth = H * v / sh.coaptation_height_mm
-        g0 = self.g0 + self.central_retreat(t)
+        g0 = self.g0 + self.retreat(t)
         D = 0.5 * T + g0 + self.g1 * depth * depth
         band = B + D[:, None] * n + (ztop - H * v)[:, None] * _Z
         # body: in elevation a quadratic Bezier from the band's top (vertical there) to the
@@ -534,7 +563,7 @@ class LeafletTruth:
         """Height (mm) over which this leaflet touches a neighbour at chart t: the band
         height when closure = 1 and no central gap parts the bands there, else 0."""
         t = np.atleast_1d(np.asarray(t, float))
-        touching = (self.closure >= 1.0) & (self._geom.central_retreat(t) == 0.0)
+        touching = (self.closure >= 1.0) & (self._geom.retreat(t) == 0.0)
         return self.band_height(t) * touching
 
     def annulus_arc(self, n: int = 200) -> np.ndarray:

@@ -1114,10 +1114,15 @@ def test_a_central_coaptation_gap_is_not_bridged(tmp_path):
     mm^2 of coaptation and a 27.8 mm base line, as on the closed valve. The contact found
     presses together over a millimetre on average, no slit's graze: the model's own
     tolerance is used (within a thickness the area was 12.0 mm^2, the lowest height 0.94
-    mm). Measured: the base line along the commissural stretches only, 7.5 mm of the 9.2
+    mm). Measured: the base line along the commissural stretches only, 6.8 mm of the 9.2
     mm where the construction's bands come within the model's tolerance (too short to be
     carried on to the commissures, `coaptation._to_commissures`), the area 9.3 mm^2
-    against 8.1, the lowest height 0.35 mm against 0.50. Each run's commissural end lies
+    against 8.1, the lowest height 0.35 mm against 0.50. By the gap the model rounds the
+    contact's side, which runs down the band: its columns enter the contact from the side
+    and are left off the base line (`coaptation._off_the_side`), so it stops where the
+    leaflets begin to part, about a millimetre before the bands stand the tolerance apart
+    (the line 7.5 mm before, running down the side: the largest height 2.06 mm against
+    1.44, now 1.55; the mean 1.01 against 0.85, now 0.92). Each run's commissural end lies
     in the two thicknesses and one feature by the chart's edge that the model is unsure
     of, and, the run being too short to carry on, is used as found: there one run's
     heights dip to 0.35 mm and rise again to 1.05, where the other's fall to 0.50 (before
@@ -1151,7 +1156,9 @@ def test_a_central_coaptation_gap_is_not_bridged(tmp_path):
           f"tolerance: {2 * band['base line length']:.2f}), area {got[f'{pre} area (3D)']:.1f} mm^2 "
           f"({2 * band['area (3D)']:.1f})")
     assert not np.any((at > 0.3) & (at < 0.7)), "the base line bridges the central gap"
-    assert 0.75 < got[f"{pre} base line length"] / (2 * band["base line length"]) < 1.0
+    assert 0.7 < got[f"{pre} base line length"] / (2 * band["base line length"]) < 1.0
+    assert abs(got[f"{pre} height (max)"] - band["heights"].max()) < 0.2
+    assert abs(got[f"{pre} height (mean)"] - band["heights"].mean()) < 0.1
     assert got["Coaptation contact tolerance"] == pytest.approx(contact_tolerance(thickness, p95))
     assert got[f"{pre} area (3D)"] / (2 * band["area (3D)"]) < 1.25
     assert abs(got[f"{pre} height (min)"] - band["heights"].min()) < 0.2
@@ -1166,6 +1173,53 @@ def test_a_central_coaptation_gap_is_not_bridged(tmp_path):
     assert plan["title"] == "seen from the atrium" and plan["xlabel"] == "valve frame x (mm)"
     assert plan["legend"].count("coaptation base line") == 1 and "notch (tenting height)" in plan["legend"]
     assert len(lines[("anterior", "posterior")].base_runs) == 2
+
+
+@pytest.mark.parametrize("mesh, length_mm", [("fine", 5.0), ("as_they_come", 8.0)])
+def test_lines_stop_at_a_commissural_gap(mesh, length_mm):
+    """The default closed phantom with a gap at one commissure: the bands 1 mm apart over
+    its last 5 or 8 mm (longer than the two thicknesses and one feature by the chart's
+    edge within which a contact is carried on to a commissure; a shorter gap is bridged,
+    as said in `coaptation._to_commissures`). The lines run to the commissure at the other
+    end only, and at the gap stop where the leaflets begin to part side by side.
+
+    Before the columns entering the contact from the side were left off the base line at
+    such an end (`coaptation._off_the_side`; they were at a three-leaflet valve's centre
+    only), the base line ran down the contact's side: 7% long on the fine mesh (5 mm gap)
+    and 15% on the mesh as it comes (8 mm), its gap end 1.9 and 3.1 mm from the
+    construction's, the mean heights 0.13 and 0.04 mm low. Measured now: the base line
+    -4.0 and -3.8% (it stops at the model's rounding of the contact's side, 0.9 mm before
+    the bands stand the model's tolerance apart), the margin +0.3 and +2.1%, the mean
+    heights +0.05 and +0.07 mm, carried on 2.8 and 2.7 mm at the other commissure."""
+    from dataclasses import replace
+
+    from MitralGeomLib.phantom_closed import resolution_for
+    from MitralGeomLib.valve_measures import valve_coaptation
+
+    shape = replace(FAMILY["default"], commissural_gap_mm=1.0, commissural_gap_length_mm=length_mm)
+    if mesh == "fine":
+        ph, settings = make_closed_phantom(shape, n_s=60, n_t=120, n_cap=8), FINE_CHART
+    else:
+        ph = make_closed_phantom(shape, noise_mm=0.05, transform="random", seed=7, **resolution_for(5000))
+        settings = CHART
+    model = mg.analyze(ph.leaflets, settings)
+    got = model.measurements()
+    pre = "Coaptation anterior - posterior"
+    base = valve_coaptation(model)[1][("anterior", "posterior")].base
+    touching = ph.truth.contact_columns("anterior", "posterior", got["Coaptation contact tolerance"])
+    band = _band_truth(ph.truth.leaflets["anterior"], t=touching)
+    ratio = {k: got[f"{pre} {k}"] / band[k] - 1 for k in ("base line length", "margin line length")}
+    # each end of the construction's base line: how far the modelled line's nearest end lies
+    ends = [float(np.linalg.norm(base[[0, -1]] - e, axis=1).min()) for e in band["base"][[0, -1]]]
+    mean = got[f"{pre} height (mean)"] - band["heights"].mean()
+    carried = got[f"{pre} base line extrapolated length"]
+    print(f"\n{mesh}, {length_mm} mm gap: lines {ratio}, ends off {ends} mm, mean height {mean:+.3f} mm, "
+          f"carried on {carried:.2f} mm")
+    assert -0.06 < ratio["base line length"] < 0.0 and abs(ratio["margin line length"]) < 0.03
+    assert max(ends) < 1.2
+    assert abs(mean) < 0.1 and abs(mean) < got[f"{pre} height uncertainty"]
+    # carried on at one commissure only: two thicknesses (about 1 mm each), one feature
+    assert 2.0 < carried < 4.0
 
 
 def test_three_leaflet_phantom_analysed_tenting():

@@ -158,6 +158,36 @@ def test_a_central_gap_parts_the_bands_over_the_middle():
         replace(FAMILY["three_leaflet"], central_gap_mm=0.6).validate()
 
 
+def test_a_commissural_gap_parts_the_bands_by_the_first_commissure():
+    """commissural_gap_mm over commissural_gap_length_mm: the bands that far apart along
+    the last 5 mm (along the coaptation line's chord) before the first commissure, on both
+    leaflets (which run the line opposite ways), touching from 2 mm past that on (to
+    0.03 mm: the coarse meshes' facets); no coaptation height over the gap; refused with
+    three leaflets or when too long."""
+    ph = make_closed_phantom(replace(FAMILY["default"], commissural_gap_mm=1.0, commissural_gap_length_mm=5.0),
+                             **COARSE)
+    first = ph.shape.ring(ph.shape.commissures()[0])
+    t = np.linspace(0.0, 1.0, 400)
+    for name, other in (("anterior", "posterior"), ("posterior", "anterior")):
+        leaf = ph.truth.leaflets[name]
+        top = ph.truth.to_valve(leaf.atrial(leaf.band_start(t), t))
+        ends = top[[0, -1], :2]
+        near, far = sorted(ends, key=lambda e: np.linalg.norm(e - first[:2]))
+        chord = (far - near) / np.linalg.norm(far - near)
+        along = (top[:, :2] - near) @ chord  # mm from the first commissure's end of the line
+        for sel, want in ((along < 4.5, 1.0), ((along > 7.5) & (along < 12.0), 0.0)):
+            ts = t[sel]
+            s = leaf.band_start(ts)[None, :] + np.linspace(0.1, 0.9, 5)[:, None] * (1 - leaf.band_start(ts)[None, :])
+            d = signed_distance(ph.leaflets[other], leaf.atrial(s, np.broadcast_to(ts, s.shape)).reshape(-1, 3))
+            assert np.allclose(d, want, atol=0.03), (name, want, d.min(), d.max())
+        assert np.all(leaf.coaptation_height(t[along < 6.9]) == 0)
+        assert np.allclose(leaf.coaptation_height(t[along > 7.1]), leaf.band_height(t[along > 7.1]))
+    with pytest.raises(InputError, match="commissural_gap_mm"):
+        replace(FAMILY["three_leaflet"], commissural_gap_mm=1.0, commissural_gap_length_mm=5.0).validate()
+    with pytest.raises(InputError, match="commissural_gap_length_mm"):
+        replace(FAMILY["default"], commissural_gap_mm=1.0, commissural_gap_length_mm=20.0).validate()
+
+
 def test_coaptation_band_is_shared_and_tapers(fine):
     ph = fine["default"]
     ant, post = (ph.truth.leaflets[n] for n in ("anterior", "posterior"))
