@@ -561,7 +561,8 @@ class LeafletTruth:
 
     def coaptation_height(self, t) -> np.ndarray:
         """Height (mm) over which this leaflet touches a neighbour at chart t: the band
-        height when closure = 1 and no central gap parts the bands there, else 0."""
+        height when closure = 1 and no gap (central or commissural) parts the bands there,
+        else 0."""
         t = np.atleast_1d(np.asarray(t, float))
         touching = (self.closure >= 1.0) & (self._geom.retreat(t) == 0.0)
         return self.band_height(t) * touching
