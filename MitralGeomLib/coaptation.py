@@ -671,8 +671,8 @@ def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, rim: np.nda
     the free edge's rim ``rim``, `_free_edge_rim`) of the chart's first or last column,
     the stretch where the model is unsure of its sides (below); the length of base line
     carried on (mm); and, at the lines' start and at their end, whether the base line and
-    whether the margin were carried on there. Not towards an end whose ``open_ends`` entry (start, end) is
-    False: another run of touching columns lies between it and the chart's edge, the
+    whether the margin were carried on there. Not towards an end whose ``open_ends``
+    entry (start, end) is False: another run of touching columns lies between it and the chart's edge, the
     leaflets touching again nearer the commissure (so the columns between part, or the
     model is wrong there), and carried on, the lines would run over that run's. Such a run
     may be only a few columns of the unsure stretch; the lines then stop at the break (on
@@ -700,8 +700,10 @@ def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, rim: np.nda
     chords of the columns two to three thicknesses from the run's end, about where the
     base line's last point kept lies, so a taller band there counts more than a contact
     with next to no height). A base line shorter than those six thicknesses is left as
-    found. (Where the contact ends mid-chart, at a gap or where a third leaflet meets the
-    pair, it is not carried on there.)
+    found (``base`` as given: at an end not at a commissure it may be trimmed,
+    `_off_the_side`, so a short run trimmed by a gap may be left as found at its
+    commissural end too). (Where the contact ends mid-chart, at a gap or where a third
+    leaflet meets the pair, it is not carried on there.)
     """
     carried, ends = 0.0, [(False, False), (False, False)]
     if len(base) < 2 or arclength(base)[-1] < 6.0 * thickness_mm:
@@ -804,13 +806,15 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, anchor_mm: f
     rows, cols = first["grid"]
     edge = rim if rim is not None else first["surfaces"]["medial"].points.reshape(rows, cols, 3)[-1]
     base_runs, margin_runs, over_crest, carried, end_area = [], [], [], 0.0, 0.0
-    parts = _column_runs(found, thick)
-    for order, part in enumerate(parts):
-        run = [found[i] for i in part]
-        # not across another run's columns, nearer the commissure: the leaflets touch
-        # again there, so the columns between part (or the model is wrong there)
-        open_ends = (order == 0, order == len(parts) - 1)
-        over = _off_the_side(run, _at_commissures(run, edge, thick, feature_mm, open_ends))
+    runs = [[found[i] for i in part] for part in _column_runs(found, thick)]
+    # not across another run's columns, nearer the commissure: the leaflets touch again
+    # there, so the columns between part (or the model is wrong there)
+    opens = [(order == 0, order == len(runs) - 1) for order in range(len(runs))]
+    overs = [_off_the_side(run, _at_commissures(run, edge, thick, feature_mm, ends))
+             for run, ends in zip(runs, opens, strict=True)]
+    if not any(overs):  # every column enters from the side: no top edge to tell from it
+        overs = runs
+    for run, over, open_ends in zip(runs, overs, opens, strict=True):
         over_crest.extend(over)
         margin = np.array([f[2] for f in run])
         if over:

@@ -109,7 +109,8 @@ class ClosedValveShape:
         bands stand ``commissural_gap_mm`` further apart, parallel, over the last
         ``commissural_gap_length_mm`` of the coaptation line (measured along its chord)
         before the first commissure (``commissure_angles[0]``; the anterior leaflet's t = 0
-        end), the gap opening smoothly over the two millimetres before that. 0: none.
+        end), the gap opening smoothly over the two millimetres before that; both 0 (none)
+        or both positive, the gap and its opening along at most half the line.
     thickness_mm, thickness_edge_mm, thickness_belly_mm : float
         Thickness T(s, t) = thickness_mm + thickness_edge_mm s + thickness_belly_mm sin(pi t),
         measured along the mid-sheet normal; thickness_edge_mm >= 0 (thicker at the free
@@ -188,15 +189,11 @@ class ClosedValveShape:
         need(self.central_gap_mm >= 0 and (self.central_gap_mm == 0 or self.n_leaflets == 2),
              f"central_gap_mm must be >= 0, and is for two leaflets only; got {self.central_gap_mm} with "
              f"{self.n_leaflets} leaflets.")
-        need(self.commissural_gap_mm >= 0 and self.commissural_gap_length_mm >= 0
-             and (self.commissural_gap_mm == 0 or self.n_leaflets == 2),
-             "commissural_gap_mm and commissural_gap_length_mm must be >= 0, and a commissural gap is for "
-             f"two leaflets only; got {self.commissural_gap_mm}, {self.commissural_gap_length_mm} with "
-             f"{self.n_leaflets} leaflets.")
-        need(self.commissural_gap_length_mm <= 0.4 * self.commissural_diameter_mm,
-             "commissural_gap_length_mm must leave the leaflets touching over the middle: at most 0.4 of "
-             f"commissural_diameter_mm ({0.4 * self.commissural_diameter_mm:.1f} mm), got "
-             f"{self.commissural_gap_length_mm}.")
+        gap, length = self.commissural_gap_mm, self.commissural_gap_length_mm
+        need(gap >= 0 and length >= 0 and (gap > 0) == (length > 0) and (gap == 0 or self.n_leaflets == 2),
+             "commissural_gap_mm and commissural_gap_length_mm must both be 0 (no gap) or both positive, "
+             f"and a commissural gap is for two leaflets only; got {gap}, {length} with {self.n_leaflets} "
+             "leaflets.")
         need(self.thickness_mm > 0 and self.thickness_edge_mm >= 0
              and self.thickness_mm - abs(self.thickness_belly_mm) > 0.05,
              "the thickness must stay positive and grow towards the free edge: thickness_mm > 0, "
@@ -219,6 +216,14 @@ class ClosedValveShape:
         need(np.all(sectors > np.radians(40)),
              "commissure_angles must increase within one turn and leave every leaflet at least 40 deg "
              f"of the ring; got {np.round(c, 3).tolist()} rad.")
+        if length > 0:
+            # the coaptation line runs between the commissures, inset at each end
+            ring_xy = self.ring(c)[:, :2]
+            line = float(np.linalg.norm(ring_xy[1] - ring_xy[0])) - 2.0 * self.commissure_inset_mm
+            need(length + 2.0 <= 0.5 * line,
+                 "commissural_gap_length_mm and the 2 mm over which the gap opens must leave the leaflets "
+                 f"touching over half the coaptation line ({line:.1f} mm here): at most {0.5 * line - 2.0:.1f} "
+                 f"mm, got {length}.")
         names = self.leaflet_names()
         need(len(names) == self.n_leaflets and len(set(names)) == len(names),
              f"names must be {self.n_leaflets} distinct leaflet names, got {names!r}.")

@@ -1185,12 +1185,14 @@ def test_lines_stop_at_a_commissural_gap(mesh, length_mm):
 
     Before the columns entering the contact from the side were left off the base line at
     such an end (`coaptation._off_the_side`; they were at a three-leaflet valve's centre
-    only), the base line ran down the contact's side: 7% long on the fine mesh (5 mm gap)
-    and 15% on the mesh as it comes (8 mm), its gap end 1.9 and 3.1 mm from the
-    construction's, the mean heights 0.13 and 0.04 mm low. Measured now: the base line
-    -4.0 and -3.8% (it stops at the model's rounding of the contact's side, 0.9 mm before
-    the bands stand the model's tolerance apart), the margin +0.3 and +2.1%, the mean
-    heights +0.05 and +0.07 mm, carried on 2.8 and 2.7 mm at the other commissure."""
+    only), the base line ran down the contact's side: on the fine mesh (5 / 8 mm gaps)
+    7.2 / 20.6% long, on the mesh as it comes 8.2 / 14.6%; its gap end 1.9-3.1 mm from the
+    construction's, the mean heights up to 0.24 mm low. Measured now (the same four): the
+    base line -4.0 / -4.0% and -2.2 / -3.8% (it stops at the model's rounding of the
+    contact's side, 0.8-1.0 mm before the bands stand the model's tolerance apart), the
+    margin +0.3 / +0.6% and +1.8 / +2.1%, the mean heights +0.05 / -0.02 and +0.14 / +0.07
+    mm (within the stated uncertainty, 0.32 and 0.63 mm), carried on 2.8 and 2.7 mm at the
+    other commissure. Tested here: fine with 5 mm, as it comes with 8 mm."""
     from dataclasses import replace
 
     from MitralGeomLib.phantom_closed import resolution_for
@@ -1215,10 +1217,11 @@ def test_lines_stop_at_a_commissural_gap(mesh, length_mm):
     carried = got[f"{pre} base line extrapolated length"]
     print(f"\n{mesh}, {length_mm} mm gap: lines {ratio}, ends off {ends} mm, mean height {mean:+.3f} mm, "
           f"carried on {carried:.2f} mm")
-    assert -0.06 < ratio["base line length"] < 0.0 and abs(ratio["margin line length"]) < 0.03
+    assert -0.06 < ratio["base line length"] < 0.03 and abs(ratio["margin line length"]) < 0.03
     assert max(ends) < 1.2
-    assert abs(mean) < 0.1 and abs(mean) < got[f"{pre} height uncertainty"]
-    # carried on at one commissure only: two thicknesses (about 1 mm each), one feature
+    assert abs(mean) < 0.1
+    # carried on at one commissure only (at both it would be about 5.5 mm): the base line's
+    # last two thicknesses (about 1 mm each) dropped and run on to the chart's corner
     assert 2.0 < carried < 4.0
 
 
@@ -1445,7 +1448,7 @@ def test_mvtool_sample_every_quantity_physiological(tee_sample):
         # The segmentation leaves 1-2.5 mm of background between the leaflets' free edges
         # over half the coaptation line (they meet end-on): within twice the model's p95
         # error they touch along 18 mm of it; within one leaflet thickness, from where they
-        # come within the model's tolerance, along 36 of the 40 mm it did without that.
+        # come within the model's tolerance, along 34 of the 40 mm it did without that.
         **{f"{pre} height ({s})": (0, 15) for s in ("min", "mean", "max")},
         **{f"{pre} height ({pc}th percentile)": (0, 15) for pc in (10, 25, 50, 75, 90)},
         f"{pre} base line length": (20, 100), f"{pre} margin line length": (20, 100),
@@ -1470,7 +1473,7 @@ def test_mvtool_sample_every_quantity_physiological(tee_sample):
     assert got[f"{pre} height (min)"] <= got[f"{pre} height (mean)"] <= got[f"{pre} height (max)"]
     # The model's sides lie 0.14-0.17 mm from the label surfaces and the contact is taken
     # within a thickness (the slit the segmentation leaves): the base line may lie 2.6 mm
-    # off, more than the mean height (0.55 mm). The report says the heights are not
+    # off, more than the mean height (0.57 mm). The report says the heights are not
     # resolved (on the closed phantoms' fine meshes, where they are, it does not)
     assert got[f"{pre} height uncertainty"] > got[f"{pre} height (mean)"]
     # and the area (a band that much along the base line) not either

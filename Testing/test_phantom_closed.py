@@ -163,7 +163,8 @@ def test_a_commissural_gap_parts_the_bands_by_the_first_commissure():
     the last 5 mm (along the coaptation line's chord) before the first commissure, on both
     leaflets (which run the line opposite ways), touching from 2 mm past that on (to
     0.03 mm: the coarse meshes' facets); no coaptation height over the gap; refused with
-    three leaflets or when too long."""
+    three leaflets, when the gap and its opening run over more than half the coaptation
+    line, and with one of the two 0."""
     ph = make_closed_phantom(replace(FAMILY["default"], commissural_gap_mm=1.0, commissural_gap_length_mm=5.0),
                              **COARSE)
     first = ph.shape.ring(ph.shape.commissures()[0])
@@ -184,8 +185,12 @@ def test_a_commissural_gap_parts_the_bands_by_the_first_commissure():
         assert np.allclose(leaf.coaptation_height(t[along > 7.1]), leaf.band_height(t[along > 7.1]))
     with pytest.raises(InputError, match="commissural_gap_mm"):
         replace(FAMILY["three_leaflet"], commissural_gap_mm=1.0, commissural_gap_length_mm=5.0).validate()
-    with pytest.raises(InputError, match="commissural_gap_length_mm"):
-        replace(FAMILY["default"], commissural_gap_mm=1.0, commissural_gap_length_mm=20.0).validate()
+    with pytest.raises(InputError, match="commissural_gap_length_mm"):  # the line is 27 mm long
+        replace(FAMILY["default"], commissural_gap_mm=1.0, commissural_gap_length_mm=12.0).validate()
+    replace(FAMILY["default"], commissural_gap_mm=1.0, commissural_gap_length_mm=11.5).validate()
+    for gap, length in ((1.0, 0.0), (0.0, 5.0)):
+        with pytest.raises(InputError, match="both be 0"):
+            replace(FAMILY["default"], commissural_gap_mm=gap, commissural_gap_length_mm=length).validate()
 
 
 def test_coaptation_band_is_shared_and_tapers(fine):
