@@ -547,9 +547,14 @@ def _at_commissures(run: list, edge: np.ndarray, thickness_mm: float, feature_mm
     """Whether the run of touching columns ``run`` ends at a commissure, at its start and
     at its end: within two thicknesses and one feature ``feature_mm`` (along the chart's
     last row ``edge``, the free edge) of the chart's first or last column, the stretch
-    where a chart model is unsure of its sides (`_to_commissures`), with no other run
-    between (``open_ends``, see there). Elsewhere the contact ends because the leaflets
-    part: at a gap between them, or where a third leaflet meets the pair."""
+    where a chart model is unsure of its sides (`_to_commissures`), and ``open_ends``
+    (start, end) True there. False says another run of touching columns lies between that
+    end and the chart's edge, the leaflets touching again nearer the commissure (so the
+    columns between part, or the model is wrong there); carried on, the lines would run
+    over that run's. Such a run may be only a few columns of the unsure stretch; the lines
+    then stop at the break (on one of thirty phantoms as meshes come, the margin 3.5%
+    short). Elsewhere the contact ends because the leaflets part: at a gap between them,
+    or where a third leaflet meets the pair."""
     along = arclength(edge)
     to_edge = (along[run[0][0]], along[-1] - along[run[-1][0]])
     return tuple(bool(open_ends[k] and to_edge[k] <= 2.0 * thickness_mm + feature_mm) for k in (0, 1))
@@ -664,19 +669,13 @@ def _free_edge_rim(surfaces: dict, grid: tuple[int, int]) -> np.ndarray | None:
 
 
 def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, rim: np.ndarray,
-                    thickness_mm: float, feature_mm: float = 0.0,
-                    open_ends: tuple = (True, True)) -> tuple[np.ndarray, np.ndarray, float, tuple]:
-    """A run's base and margin lines carried on to the commissures where the run ends at
-    one (`_at_commissures`): within two thicknesses and one feature ``feature_mm`` (along
-    the free edge's rim ``rim``, `_free_edge_rim`) of the chart's first or last column,
-    the stretch where the model is unsure of its sides (below); the length of base line
-    carried on (mm); and, at the lines' start and at their end, whether the base line and
-    whether the margin were carried on there. Not towards an end whose ``open_ends``
-    entry (start, end) is False: another run of touching columns lies between it and the chart's edge, the
-    leaflets touching again nearer the commissure (so the columns between part, or the
-    model is wrong there), and carried on, the lines would run over that run's. Such a run
-    may be only a few columns of the unsure stretch; the lines then stop at the break (on
-    one of thirty phantoms as meshes come, the margin 3.5% short).
+                    thickness_mm: float, at_commissures: tuple) -> tuple[np.ndarray, np.ndarray, float, tuple]:
+    """A run's base and margin lines carried on to the commissures at its ends that are at
+    one (``at_commissures``, start and end, from `_at_commissures` along the free edge's
+    rim ``rim``, `_free_edge_rim`: within two thicknesses and one feature of the chart's
+    first or last column, the stretch where the model is unsure of its sides, below); the
+    length of base line carried on (mm); and, at the lines' start and at their end,
+    whether the base line and whether the margin were carried on there.
 
     The chart stops a rim band (about a thickness) short of each commissural edge, and
     over the two thicknesses before that the modelled sides of both leaflets bend towards
@@ -709,10 +708,9 @@ def _to_commissures(run: list, base: np.ndarray, margin: np.ndarray, rim: np.nda
     if len(base) < 2 or arclength(base)[-1] < 6.0 * thickness_mm:
         return base, margin, carried, tuple(ends)
     along_rim = arclength(rim)
-    at = _at_commissures(run, rim, thickness_mm, feature_mm, open_ends)
     for last in (True, False):
         cs = run if last else run[::-1]
-        if not at[int(last)]:
+        if not at_commissures[int(last)]:
             continue
         corner = rim[-1] if last else rim[0]
         b, m = (base, margin) if last else (base[::-1], margin[::-1])
@@ -761,7 +759,7 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, anchor_mm: f
     feature_mm : float
         The model's feature size (`Settings.chart_feature_mm`): how much further than two
         thicknesses in from a commissure a contact may end and still be carried on to it
-        (`_to_commissures`). The default 0 is for exact sides; pass a model's.
+        (`_at_commissures`, `_to_commissures`). The default 0 is for exact sides; pass a model's.
 
     Returns
     -------
@@ -809,19 +807,19 @@ def coaptation_pair(first: dict, second: dict, tolerance_mm: float, anchor_mm: f
     runs = [[found[i] for i in part] for part in _column_runs(found, thick)]
     # not across another run's columns, nearer the commissure: the leaflets touch again
     # there, so the columns between part (or the model is wrong there)
-    opens = [(order == 0, order == len(runs) - 1) for order in range(len(runs))]
-    overs = [_off_the_side(run, _at_commissures(run, edge, thick, feature_mm, ends))
-             for run, ends in zip(runs, opens, strict=True)]
+    ats = [_at_commissures(run, edge, thick, feature_mm, (order == 0, order == len(runs) - 1))
+           for order, run in enumerate(runs)]
+    overs = [_off_the_side(run, at) for run, at in zip(runs, ats, strict=True)]
     if not any(overs):  # every column enters from the side: no top edge to tell from it
         overs = runs
-    for run, over, open_ends in zip(runs, overs, opens, strict=True):
+    for run, over, at in zip(runs, overs, ats, strict=True):
         over_crest.extend(over)
         margin = np.array([f[2] for f in run])
         if over:
             base = np.array([f[1] for f in over])
             base = smooth_arc(base, half) if len(base) >= 5 else base
             if rim is not None:
-                base, margin, added, ends = _to_commissures(run, base, margin, rim, thick, feature_mm, open_ends)
+                base, margin, added, ends = _to_commissures(run, base, margin, rim, thick, at)
                 carried += added
                 # the band the lines are carried on over, from the end columns to the lines' ends
                 for k, f, (base_on, margin_on) in ((0, run[0], ends[0]), (-1, run[-1], ends[1])):

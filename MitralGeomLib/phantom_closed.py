@@ -324,6 +324,12 @@ class _LeafletGeometry:
             span = 0.6 if k == 0 else -0.6
             ends.append(_solve_angle(fn, near, near + span, target))
         self.phi0, self.phi1 = ends
+        # the leaflets share the coaptation line but run it opposite ways: its end by the
+        # first commissure, where a commissural gap lies
+        first = sh.ring(sh.commissures()[0])[:2]
+        line_ends = curve.at(np.array([curve.xi0, curve.xi1]))[0][:, :2]
+        near_first = np.linalg.norm(line_ends[0] - first) <= np.linalg.norm(line_ends[1] - first)
+        self.xi_first = curve.xi0 if near_first else curve.xi1
         dz = self._profile(np.linspace(0.0, 1.0, 201))[5]
         if dz.min() < 0.5:
             raise InputError(f"the coaptation band's top rises to {-dz.min():.1f} mm below the annulus "
@@ -360,12 +366,7 @@ class _LeafletGeometry:
         central = 0.5 * self.shape.central_gap_mm * x * x * (3.0 - 2.0 * x)
         if self.shape.commissural_gap_mm == 0:
             return central
-        c = self.curve
-        # the leaflets share the line but run it opposite ways: its end by the first commissure
-        first = self.shape.ring(self.shape.commissures()[0])[:2]
-        ends = c.at(np.array([c.xi0, c.xi1]))[0][:, :2]
-        end = c.xi0 if np.linalg.norm(ends[0] - first) <= np.linalg.norm(ends[1] - first) else c.xi1
-        y = np.clip((self.shape.commissural_gap_length_mm + 2.0 - np.abs(self.xi(t) - end)) / 2.0, 0.0, 1.0)
+        y = np.clip((self.shape.commissural_gap_length_mm + 2.0 - np.abs(self.xi(t) - self.xi_first)) / 2.0, 0.0, 1.0)
         return central + 0.5 * self.shape.commissural_gap_mm * y * y * (3.0 - 2.0 * y)
 
     def _profile(self, t):

@@ -349,6 +349,14 @@ def _lines_of(run):
     return np.array([f[1] for f in run]), np.array([f[2] for f in run])
 
 
+def _carried_on(run, base, margin, rim, thick, **at_kw):
+    """`coaptation._to_commissures` at the ends `coaptation._at_commissures` finds at a
+    commissure (``at_kw``: its feature_mm, open_ends), as `coaptation_pair` calls them."""
+    from MitralGeomLib.coaptation import _at_commissures, _to_commissures
+
+    return _to_commissures(run, base, margin, rim, thick, _at_commissures(run, rim, thick, **at_kw))
+
+
 def _flat_run(js):
     """A level contact over columns ``js`` (`_columns`), its base at z = 0, its margin at
     z = -2 on the rim."""
@@ -360,7 +368,7 @@ def test_coaptation_lines_carried_on_to_the_commissures():
     unsure ends, to the plane through the corner; lines ending away from it are left as
     found; a contact stopping short of the rim keeps its margin; breaks join only where the
     bases stay within a thickness."""
-    from MitralGeomLib.coaptation import _column_runs, _straight_on, _to_commissures
+    from MitralGeomLib.coaptation import _column_runs, _straight_on
 
     # a straight line whose last millimetre rises: dropped, the rest carried on to x = 12
     x = np.linspace(0.0, 10.0, 101)
@@ -383,7 +391,7 @@ def test_coaptation_lines_carried_on_to_the_commissures():
     for at_rim, trimmed in ((np.ones(len(js), bool), 0), (np.zeros(len(js), bool), 0), (short_by_the_end, 9)):
         run = _columns(js, rise, np.full(len(js), -2.0), at_rim)
         base, margin = _lines_of(run)
-        b, m, carried, ends = _to_commissures(run, base, margin, rim, thick)
+        b, m, carried, ends = _carried_on(run, base, margin, rim, thick)
         assert ends == ((True, True), (True, True))
         for got_line, z in ((b, 0.0), (m, -2.0)):
             assert got_line[0, 0] == pytest.approx(0.0) and got_line[-1, 0] == pytest.approx(30.0)
@@ -399,22 +407,22 @@ def test_coaptation_lines_carried_on_to_the_commissures():
     zigzag[60] = False  # mid-chart: kept
     run = _columns(js, rise, np.where(zigzag, -2.0, -1.5), zigzag)  # those stop 0.5 mm higher
     base, margin = _lines_of(run)
-    _, m, _, _ = _to_commissures(run, base, margin, rim, thick)
+    _, m, _, _ = _carried_on(run, base, margin, rim, thick)
     assert len(m) == len(margin) - 5 + 2 and np.sum(m[:, 2] == -1.5) == 1  # only the mid-chart one
     # a run ending 1.5 mm (one and a half thicknesses) from the chart's first column: carried on
     run = _flat_run(js[4:])
     base, margin = _lines_of(run)
-    b, m, _, ends = _to_commissures(run, base, margin, rim, thick)
+    b, m, _, ends = _carried_on(run, base, margin, rim, thick)
     assert b[0, 0] == pytest.approx(0.0) and m[0, 0] == pytest.approx(0.0) and ends[0] == (True, True)
     # ... but not where another run lies between it and that column (`coaptation_pair`)
-    b, m, _, ends = _to_commissures(run, base, margin, rim, thick, open_ends=(False, True))
+    b, m, _, ends = _carried_on(run, base, margin, rim, thick, open_ends=(False, True))
     assert np.allclose(b[0], base[0]) and np.allclose(m[0], margin[0])
     assert ends == ((False, False), (True, True))
     # a run ending 3.5 mm (three and a half thicknesses) from the chart's first column: left
     # as found there
     run = _flat_run(js[12:])
     base, margin = _lines_of(run)
-    b, m, _, ends = _to_commissures(run, base, margin, rim, thick)
+    b, m, _, ends = _carried_on(run, base, margin, rim, thick)
     assert np.allclose(b[0], base[0]) and np.allclose(m[0], margin[0]) and b[-1, 0] == pytest.approx(30.0)
     assert ends[0] == (False, False) and ends[1] == (True, True)
     # a model resolving 1.5 mm features is unsure of its sides one feature further in: a run
@@ -422,7 +430,7 @@ def test_coaptation_lines_carried_on_to_the_commissures():
     for first, carried_on in ((10, True), (16, False)):
         run = _flat_run(js[first:])
         base, margin = _lines_of(run)
-        b, m, _, ends = _to_commissures(run, base, margin, rim, thick, feature_mm=1.5)
+        b, m, _, ends = _carried_on(run, base, margin, rim, thick, feature_mm=1.5)
         assert ends[0] == (carried_on, carried_on) and ends[1] == (True, True)
         assert (b[0, 0] == pytest.approx(0.0)) if carried_on else np.allclose(b[0], base[0])
     # a missing column (bases 0.5 mm apart) joins; five missing (1.5 mm) split
@@ -442,7 +450,7 @@ def test_base_line_carried_on_along_a_curving_band():
     the band, not off it on a straight line: a band on a cylinder of radius 10 mm, 2 mm
     high, its contact ending 0.5 mm from each corner; the base line carried on keeps to the
     cylinder and 2 mm above the margin, up to the plane the straight line stops at."""
-    from MitralGeomLib.coaptation import _along_the_band, _straight_on, _to_commissures
+    from MitralGeomLib.coaptation import _along_the_band, _straight_on
 
     R, thick = 10.0, 1.0
     angle = np.linspace(0.0, 3.0, 121)  # 30 mm of free edge, columns 0.25 mm apart
@@ -450,7 +458,7 @@ def test_base_line_carried_on_along_a_curving_band():
     run = [(int(j), b, m, 0.0, np.array([0.0, 0.0, -1.0]), False, True)
            for j, b, m in zip(js, _on_cylinder(R, angle[js], 0.0), _on_cylinder(R, angle[js], -2.0), strict=True)]
     base, margin = _lines_of(run)
-    b, m, carried, ends = _to_commissures(run, base, margin, rim, thick)
+    b, m, carried, ends = _carried_on(run, base, margin, rim, thick)
     assert ends == ((True, True), (True, True))
     # on the cylinder and level (the margin's own straight last 0.5 mm, and the base line's
     # last 0.1-0.2 mm beyond the margin's end, keep to their tangent planes: 0.06 mm out)
@@ -1202,7 +1210,8 @@ def test_lines_stop_at_a_commissural_gap(mesh, length_mm):
     if mesh == "fine":
         ph, settings = make_closed_phantom(shape, n_s=60, n_t=120, n_cap=8), FINE_CHART
     else:
-        ph = make_closed_phantom(shape, noise_mm=0.05, transform="random", seed=7, **resolution_for(5000))
+        _, triangles, noise, seed = AS_THEY_COME["FE resolution, 0.05 mm noise"]
+        ph = make_closed_phantom(shape, noise_mm=noise, transform="random", seed=seed, **resolution_for(triangles))
         settings = CHART
     model = mg.analyze(ph.leaflets, settings)
     got = model.measurements()
